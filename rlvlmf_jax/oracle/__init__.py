@@ -1,0 +1,1 @@
+"""oracle (placeholder package; filled by its issue)."""

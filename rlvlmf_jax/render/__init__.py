@@ -1,0 +1,3 @@
+"""Batched ray-cast renderer of MJX models (placeholder until the renderer lands)."""
+class Renderer:  # noqa: D101
+    pass

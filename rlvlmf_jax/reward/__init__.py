@@ -1,0 +1,1 @@
+"""reward (placeholder package; filled by its issue)."""

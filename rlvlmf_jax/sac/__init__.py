@@ -1,0 +1,1 @@
+"""sac (placeholder package; filled by its issue)."""
