@@ -5,11 +5,15 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from rlvlmf_jax import _mjx  # noqa: F401  (quiet first import of mjx)
 from rlvlmf_jax.envs.base import FrameState, Task
 
 # name -> "module:Class", imported on first use so that `rlvlmf tasks` stays fast.
 _REGISTRY: dict[str, str] = {
     "cartpole": "rlvlmf_jax.envs.cartpole:CartPole",
+    "drawer-open": "rlvlmf_jax.envs.drawer_open:DrawerOpen",
+    "soccer": "rlvlmf_jax.envs.soccer:Soccer",
+    "sweep-into": "rlvlmf_jax.envs.sweep_into:SweepInto",
 }
 
 

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from brax.envs.base import Env, State
-from mujoco import mjx
+from rlvlmf_jax._mjx import mjx
 
 from rlvlmf_jax.render import Renderer
 
@@ -50,8 +50,9 @@ class Task(Env):
     """Base class of the task suite; subclasses set the class attributes and the dynamics.
 
     Subclasses implement ``_reset_qpos_qvel``, ``_observe``, ``_reward``,
-    ``_terminated``, ``_progress`` and ``_success_now``; the episode logic (time limit,
-    success accumulation, substeps) is shared here.
+    ``_progress`` and ``_success_now``, and may override ``_apply_action``,
+    ``_terminated``, ``_accumulate_success`` and ``_reset_data``; the episode logic
+    (time limit, success accumulation, substeps) is shared here.
     """
 
     name: ClassVar[str]
@@ -88,9 +89,7 @@ class Task(Env):
         return float(self.mj_model.opt.timestep) * self.n_substeps
 
     def reset(self, rng: jax.Array) -> State:
-        qpos, qvel = self._reset_qpos_qvel(rng)
-        data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
-        data = mjx.forward(self.mjx_model, data)
+        data = mjx.forward(self.mjx_model, self._reset_data(rng))
         zero = jnp.zeros(())
         info = {
             "steps": zero,
@@ -101,8 +100,10 @@ class Task(Env):
         return State(data, self._observe(data), zero, zero, {}, info)
 
     def step(self, state: State, action: jax.Array) -> State:
-        action = jnp.clip(action, -1.0, 1.0)
-        data = state.pipeline_state.replace(ctrl=self._ctrl(action))
+        # A fixed dtype keeps a weakly typed action (a Python float) from changing the
+        # state's types and forcing a retrace on the next call.
+        action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+        data = self._apply_action(state.pipeline_state, action)
         data = jax.lax.fori_loop(
             0, self.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data
         )
@@ -110,6 +111,7 @@ class Task(Env):
         terminated = self._terminated(data)
         truncated = (steps >= self.horizon) & ~terminated
         info = {
+            **state.info,  # keeps keys that wrappers (brax's auto-reset) put there
             "steps": steps,
             "truncation": truncated.astype(jnp.float32),
             "progress": self._progress(data),
@@ -177,11 +179,18 @@ class Task(Env):
         return self._success_now(data).astype(jnp.float32)
 
     # ---------------------------------------------------------------- per task
+    def _reset_data(self, rng: jax.Array) -> mjx.Data:
+        """Initial data before ``mjx.forward``; override to also place mocap bodies."""
+        qpos, qvel = self._reset_qpos_qvel(rng)
+        return mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
+
     def _reset_qpos_qvel(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
         raise NotImplementedError
 
-    def _ctrl(self, action: jax.Array) -> jax.Array:
-        return action
+    def _apply_action(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+        """Writes a clipped action into the data before the substeps (controls by
+        default; mocap-driven tasks move their mocap bodies here)."""
+        return data.replace(ctrl=action)
 
     def _observe(self, data: mjx.Data) -> jax.Array:
         raise NotImplementedError

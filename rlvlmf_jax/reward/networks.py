@@ -1,0 +1,152 @@
+"""Reward networks: one uint8 image ``[h, w, 3]`` in, one scalar in ``[-1, 1]`` out.
+
+Two bodies, both ending in ``Dense(1)`` and ``tanh`` as the authors' code does:
+
+* :class:`RewardCNN` -- the authors' 4-layer CNN (kernels ``[5, 3, 3, 3]``, strides
+  ``[3, 2, 2, 2]``, channels ``[16, 32, 64, 128]``, VALID padding, ReLU, flatten).
+  With VALID padding the image must be at least 47 pixels a side: 64 x 64 gives
+  feature maps 20 -> 9 -> 4 -> 1, 48 x 48 gives 15 -> 7 -> 3 -> 1.
+* :class:`ResNet18` -- a ResNet-18 (basic blocks ``[2, 2, 2, 2]``) for the deformable
+  tasks. It uses **GroupNorm instead of BatchNorm**, so it has no mutable batch
+  statistics: ``apply`` is a pure function of (params, image), the same in training
+  and evaluation, and an ensemble is just params stacked on a leading axis. It is
+  trained from scratch (no ImageNet weights).
+
+Both accept any leading batch shape (``[..., h, w, 3]`` -> ``[...]``). uint8 input is
+scaled to ``[0, 1]``; floating input is taken to be in ``[0, 1]`` already.
+
+Ensembles: :func:`init_ensemble` vmaps ``init`` over one key per member, and
+:func:`apply_ensemble` vmaps ``apply`` over the stacked params, giving ``[M, ...]``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+def to_unit_float(frames: jax.Array, dtype: Any = jnp.float32) -> jax.Array:
+    """uint8 RGB in [0, 255] -> float in [0, 1]; floating input is passed through."""
+    if jnp.issubdtype(frames.dtype, jnp.integer):
+        return frames.astype(dtype) / 255.0
+    return frames.astype(dtype)
+
+
+def _flatten_images(frames: jax.Array) -> tuple[jax.Array, tuple[int, ...]]:
+    if frames.ndim < 3:
+        raise ValueError(f"expected images [..., h, w, c], got shape {frames.shape}")
+    lead = frames.shape[:-3]
+    return frames.reshape((-1,) + frames.shape[-3:]), lead
+
+
+class RewardCNN(nn.Module):
+    """The authors' reward CNN: 4 VALID convs with ReLU, flatten, Dense(1), tanh."""
+
+    channels: Sequence[int] = (16, 32, 64, 128)
+    kernels: Sequence[int] = (5, 3, 3, 3)
+    strides: Sequence[int] = (3, 2, 2, 2)
+    dtype: Any = jnp.float32  # compute dtype (params stay float32)
+
+    @nn.compact
+    def __call__(self, frames: jax.Array) -> jax.Array:  # [..., h, w, 3] -> [...]
+        x, lead = _flatten_images(frames)
+        side = min(x.shape[1], x.shape[2])
+        for k, s in zip(self.kernels, self.strides):
+            side = (side - k) // s + 1
+        if side < 1:
+            raise ValueError(
+                f"image {x.shape[1:3]} too small for RewardCNN (VALID convs need >= 47 px a side)")
+        x = to_unit_float(x, self.dtype)
+        for c, k, s in zip(self.channels, self.kernels, self.strides):
+            x = nn.Conv(c, (k, k), strides=(s, s), padding="VALID", dtype=self.dtype)(x)
+            x = nn.relu(x)
+        x = x.reshape((x.shape[0], -1))
+        x = nn.Dense(1, dtype=self.dtype)(x)
+        return jnp.tanh(x[:, 0]).astype(jnp.float32).reshape(lead)
+
+
+def _group_norm(channels: int, num_groups: int, dtype: Any) -> nn.GroupNorm:
+    return nn.GroupNorm(num_groups=math.gcd(num_groups, channels), dtype=dtype)
+
+
+class _BasicBlock(nn.Module):
+    """ResNet basic block (two 3x3 convs) with GroupNorm and a projection shortcut."""
+
+    features: int
+    strides: int
+    num_groups: int
+    dtype: Any
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = nn.Conv(self.features, (3, 3), (self.strides,) * 2, padding=((1, 1), (1, 1)),
+                    use_bias=False, dtype=self.dtype)(x)
+        y = nn.relu(_group_norm(self.features, self.num_groups, self.dtype)(y))
+        y = nn.Conv(self.features, (3, 3), padding=((1, 1), (1, 1)), use_bias=False,
+                    dtype=self.dtype)(y)
+        y = _group_norm(self.features, self.num_groups, self.dtype)(y)
+        if x.shape[-1] != self.features or self.strides != 1:
+            x = nn.Conv(self.features, (1, 1), (self.strides,) * 2, use_bias=False,
+                        dtype=self.dtype)(x)
+            x = _group_norm(self.features, self.num_groups, self.dtype)(x)
+        return nn.relu(x + y)
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 with GroupNorm (pure function, no batch stats), global pool, Dense(1), tanh.
+
+    ``width`` is the first stage's channels (64 in the standard net; stages double it);
+    ``num_groups`` is GroupNorm's group count (reduced to ``gcd(num_groups, channels)``).
+    """
+
+    width: int = 64
+    stage_sizes: Sequence[int] = (2, 2, 2, 2)
+    num_groups: int = 32
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, frames: jax.Array) -> jax.Array:  # [..., h, w, 3] -> [...]
+        x, lead = _flatten_images(frames)
+        x = to_unit_float(x, self.dtype)
+        x = nn.Conv(self.width, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False,
+                    dtype=self.dtype)(x)
+        x = nn.relu(_group_norm(self.width, self.num_groups, self.dtype)(x))
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        for i, n_blocks in enumerate(self.stage_sizes):
+            for j in range(n_blocks):
+                strides = 2 if (i > 0 and j == 0) else 1
+                x = _BasicBlock(self.width * 2**i, strides, self.num_groups, self.dtype)(x)
+        x = jnp.mean(x, axis=(1, 2))
+        x = nn.Dense(1, dtype=self.dtype)(x)
+        return jnp.tanh(x[:, 0]).astype(jnp.float32).reshape(lead)
+
+
+def make_network(name: str = "cnn", **kwargs: Any) -> nn.Module:
+    """``"cnn"`` -> :class:`RewardCNN`, ``"resnet18"`` -> :class:`ResNet18` (kwargs passed on)."""
+    nets = {"cnn": RewardCNN, "resnet18": ResNet18}
+    if name not in nets:
+        raise ValueError(f"unknown reward network {name!r}; choose from {sorted(nets)}")
+    return nets[name](**kwargs)
+
+
+def init_ensemble(net: nn.Module, key: jax.Array, n_members: int,
+                  image_shape: Sequence[int]) -> Any:
+    """Params of ``n_members`` independently initialised nets, stacked on axis 0."""
+    dummy = jnp.zeros((1, *image_shape), jnp.uint8)
+    keys = jax.random.split(key, n_members)
+    return jax.vmap(lambda k: net.init(k, dummy)["params"])(keys)
+
+
+def apply_ensemble(net: nn.Module, params: Any, frames: jax.Array,
+                   per_member: bool = False) -> jax.Array:
+    """Rewards of every member: ``[..., h, w, 3] -> [M, ...]``.
+
+    With ``per_member=True`` the frames carry the member axis too
+    (``[M, ..., h, w, 3]``) and member ``m`` scores ``frames[m]`` only.
+    """
+    apply = lambda p, x: net.apply({"params": p}, x)  # noqa: E731
+    return jax.vmap(apply, in_axes=(0, 0 if per_member else None))(params, frames)

@@ -1,0 +1,147 @@
+"""The command line, config files, and the rule that the HTTP path never imports JAX."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from rlvlmf_jax import cli
+from rlvlmf_jax.oracle.config import (
+    OracleConfigError, load_config_file, make_config, resolve_api_key,
+)
+from rlvlmf_jax.oracle.mock_server import MockConfig, MockVLMServer
+
+KEY = "sk-cli-SECRET-9d8e7f"
+
+
+def test_http_path_does_not_import_jax():
+    code = ("import sys\n"
+            "import rlvlmf_jax.oracle, rlvlmf_jax.oracle.vlm, rlvlmf_jax.oracle.transport\n"
+            "import rlvlmf_jax.oracle.protocols, rlvlmf_jax.oracle.cache, rlvlmf_jax.oracle.dataset\n"
+            "import rlvlmf_jax.oracle.report, rlvlmf_jax.oracle.mock_server\n"
+            "import rlvlmf_jax.oracle.commands\n"
+            "from rlvlmf_jax.oracle import VLMOracle, load_dataset\n"
+            "bad = sorted(m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'jaxlib')))\n"
+            "print(bad)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+@pytest.fixture
+def pngs(tmp_path):
+    for name, value in (("a.png", 30), ("b.png", 220)):
+        Image.fromarray(np.full((16, 16, 3), value, np.uint8)).save(tmp_path / name)
+    return str(tmp_path / "a.png"), str(tmp_path / "b.png")
+
+
+@pytest.fixture
+def server():
+    with MockVLMServer(MockConfig(api_key=KEY)) as srv:
+        yield srv
+
+
+def run(argv, capsys):
+    code = cli.main(argv)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("backend,suffix", [("openai", "/v1"), ("gemini", "/v1beta")])
+def test_label_command(server, pngs, capsys, monkeypatch, tmp_path, backend, suffix):
+    monkeypatch.setenv("CLI_KEY", KEY)
+    args = ["label", "--backend", backend, "--base-url", server.url + suffix, "--model", "mock",
+            "--api-key-env", "CLI_KEY", "--goal", "to open the drawer", *pngs,
+            "--cache", str(tmp_path / "c.sqlite")]
+    code, out, _ = run(args, capsys)
+    assert code == 0
+    assert out.startswith("label: 1 (Image 2 better), reason: ok")
+    assert "Image 2 achieves the goal better than Image 1." in out
+    code, out, _ = run([*args, "--json"], capsys)
+    assert code == 0 and json.loads(out)["cached"] is True
+    assert server.counts["requests"] == 2
+    code, out, _ = run(["label-set", "report", "--cache", str(tmp_path / "c.sqlite"),
+                        "--out", str(tmp_path / "r.html")], capsys)
+    assert code == 0 and (tmp_path / "r.html").exists()
+    assert KEY not in out and KEY.encode() not in (tmp_path / "c.sqlite").read_bytes()
+
+
+def test_label_errors_are_one_line(server, pngs, capsys, monkeypatch):
+    monkeypatch.setenv("CLI_KEY", "sk-wrong-SECRET-5566")
+    base = ["label", "--base-url", server.openai_url, "--model", "mock", "--goal", "g", *pngs]
+    code, _, err = run([*base, "--api-key-env", "CLI_KEY"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "401" in err and "SECRET" not in err
+    monkeypatch.delenv("UNSET_KEY_VAR", raising=False)
+    code, _, err = run([*base, "--api-key-env", "UNSET_KEY_VAR"], capsys)
+    assert code == 2 and "$UNSET_KEY_VAR" in err
+    code, _, err = run([*base, "--api-key-env", "", "--backend", "nope"], capsys)
+    assert code == 2 and "unknown backend" in err
+    code, _, err = run(["label", "--goal", "g", "missing.png", "b.png", "--api-key-env", ""], capsys)
+    assert code == 2 and "cannot read image" in err
+
+
+def test_help_never_shows_a_key(capsys, monkeypatch):
+    for var in ("OPENAI_API_KEY", "GEMINI_API_KEY"):
+        monkeypatch.setenv(var, KEY)
+    for command in (["label", "--help"], ["mock-vlm", "--help"], ["label-set", "--help"], ["--help"]):
+        with pytest.raises(SystemExit):
+            cli.main(command)
+        assert KEY not in capsys.readouterr().out
+
+
+def test_mock_vlm_command_serves(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "rlvlmf_jax.cli", "mock-vlm", "--port", "0",
+                             "--answer", "first"], stdout=subprocess.PIPE, text=True)
+    try:
+        url = proc.stdout.readline().split()[4]
+        import requests
+
+        reply = requests.post(url + "/v1/chat/completions", timeout=5, json={
+            "model": "m", "messages": [{"role": "user", "content": "Image 1 achieves the goal "
+                                        "better than Image 2."}]}).json()
+        assert reply["choices"][0]["message"]["content"] == "0"
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_config_files(tmp_path, monkeypatch):
+    (tmp_path / "o.toml").write_text("""
+[oracle]
+backend = "cheap"
+max_in_flight = 16
+max_queries = 500
+
+[backends.cheap]
+protocol = "gemini"
+base_url = "http://127.0.0.1:1/v1beta"
+model = "gemini-x"
+label_model = "gemini-x-lite"
+api_key_env = "MY_GEMINI"
+image_size = 300
+
+[prices."gemini-x"]
+input_per_mtok = 0.3
+output_per_mtok = 2.5
+""")
+    file = load_config_file(tmp_path / "o.toml")
+    cfg = make_config(file)
+    assert (cfg.backend.name, cfg.backend.protocol, cfg.backend.image_size) == ("cheap", "gemini", 300)
+    assert cfg.max_in_flight == 16 and cfg.max_queries == 500
+    assert cfg.price_of("gemini-x").output_per_mtok == 2.5 and cfg.price_of("nope") is None
+    assert make_config(file, max_in_flight=2).max_in_flight == 2  # flags beat the file
+    assert make_config(file, "openai").backend.model == "gpt-4o"  # presets stay available
+    (tmp_path / "o.json").write_text(json.dumps({"backends": {"local": {
+        "base_url": "http://127.0.0.1:8000/v1", "model": "qwen", "api_key_env": ""}}}))
+    local = make_config(load_config_file(tmp_path / "o.json"), "local").backend
+    assert local.protocol == "openai" and resolve_api_key(local) is None
+    monkeypatch.setenv("MY_GEMINI", KEY)
+    assert resolve_api_key(cfg.backend) == KEY
+    assert KEY not in repr(cfg)  # configs hold the variable's name, never the key
+    (tmp_path / "bad.toml").write_text("[backends.x]\nmodle = 'typo'\n")
+    with pytest.raises(OracleConfigError, match="modle"):
+        load_config_file(tmp_path / "bad.toml")
+    with pytest.raises(OracleConfigError, match="protocol"):
+        make_config(None, "openai", {"protocol": "grpc"})

@@ -1,0 +1,218 @@
+"""The oracle against a real loopback server that misbehaves the ways real APIs do."""
+
+import dataclasses
+import json
+import logging
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rlvlmf_jax.oracle.base import PairBatch
+from rlvlmf_jax.oracle.cache import LabelCache
+from rlvlmf_jax.oracle.config import BackendConfig, ModelPrice, OracleConfig
+from rlvlmf_jax.oracle.dataset import export_dataset
+from rlvlmf_jax.oracle.mock_server import MockConfig, MockVLMServer
+from rlvlmf_jax.oracle.report import report_from_cache
+from rlvlmf_jax.oracle.transport import FatalOracleError
+from rlvlmf_jax.oracle.vlm import VLMOracle
+
+KEY = "sk-SECRET-do-not-leak-7f3a9c"
+GOAL = "to open the drawer"
+GAUNTLET = ("429", "500", "503", "hang", "reset", "badjson", "empty")
+
+
+def make_pairs(n=10, seed=0, size=16):
+    """Pairs whose brightness differs, so the mock's "brighter" rule fixes each label."""
+    rng = np.random.default_rng(seed)
+    base_a, base_b = rng.permutation(n) * 20 + 10, rng.permutation(n) * 20 + 15
+    noise = rng.integers(0, 4, (2, n, size, size, 3))
+    a = (base_a[:, None, None, None] + noise[0]).astype(np.uint8)
+    b = (base_b[:, None, None, None] + noise[1]).astype(np.uint8)
+    expected = (b.reshape(n, -1).mean(1) > a.reshape(n, -1).mean(1)).astype(np.int8)
+    return PairBatch(a, b, base_a / 200.0, base_b / 200.0), expected
+
+
+@pytest.fixture
+def server():
+    srv = MockVLMServer(MockConfig(answer="brighter", retry_after_s=0.2, hang_s=1.0,
+                                   api_key=KEY)).start()
+    yield srv
+    srv.stop()
+
+
+def make_oracle(srv, protocol, monkeypatch, run_dir=None, key=KEY, **kw):
+    monkeypatch.setenv("FAULT_TEST_KEY", key)
+    url = srv.gemini_url if protocol == "gemini" else srv.openai_url
+    backend = BackendConfig(name=f"mock-{protocol}", protocol=protocol, base_url=url,
+                            model="mock-vlm", api_key_env="FAULT_TEST_KEY")
+    settings = dict(timeout_s=0.3, connect_timeout_s=1.0, backoff_base_s=0.01,
+                    backoff_max_s=0.05, max_in_flight=4, seed=0,
+                    prices=(ModelPrice("mock-vlm", 1.0, 2.0),))
+    if run_dir is not None:
+        settings.update(cache_path=str(run_dir / "labels.sqlite"),
+                        log_path=str(run_dir / "oracle.jsonl"))
+    settings.update(kw)
+    return VLMOracle(OracleConfig(backend=backend, **settings), GOAL)
+
+
+@pytest.mark.parametrize("protocol", ["openai", "gemini"])
+def test_gauntlet_then_free_rerun(server, monkeypatch, tmp_path, caplog, protocol):
+    caplog.set_level(logging.DEBUG)
+    pairs, expected = make_pairs()
+    server.inject(*GAUNTLET)
+    with make_oracle(server, protocol, monkeypatch, tmp_path) as oracle:
+        out = oracle.label(pairs)
+        stats = oracle.stats()
+    np.testing.assert_array_equal(out.labels, expected)
+    assert out.reasons == ("ok",) * 10
+    assert stats["retries"] == len(GAUNTLET)  # one retry per injected fault, no more
+    assert server.counts["requests"] == 20 + len(GAUNTLET)  # 2 calls per pair + the failures
+    assert stats["timeouts"] + stats["connection_errors"] == 2 and stats["bad_replies"] == 2
+    assert stats["tokens_in"] > 0 and stats["cost_usd"] > 0
+
+    with LabelCache(tmp_path / "labels.sqlite") as cache:  # every answer committed
+        records = list(cache.records())
+        assert sorted(r.label for r in records) == sorted(expected.tolist())
+        assert all(len(r.responses) == 2 and r.responses[1]["text"] for r in records)
+        assert all(cache.get_image(r.image_a) is not None for r in records)
+        export_dataset(cache, tmp_path / "dataset")
+        report_from_cache(cache, tmp_path / "report.html")
+    session = json.loads((tmp_path / "oracle.jsonl").read_text().splitlines()[-1])
+    assert session["pairs"] == 10 and session["retries"] == len(GAUNTLET)
+    assert session["cost_usd"] > 0 and session["reasons"] == {"ok": 10}
+
+    before = server.counts["requests"]
+    with make_oracle(server, protocol, monkeypatch, tmp_path) as again:
+        np.testing.assert_array_equal(again.label(pairs).labels, expected)
+        assert again.stats().get("http_calls", 0) == 0 and again.stats()["cache_hits"] == 10
+    assert server.counts["requests"] == before  # the second run sent nothing
+
+    for path in tmp_path.rglob("*"):  # the key is nowhere in the run directory ...
+        if path.is_file():
+            assert KEY.encode() not in path.read_bytes(), path
+    assert KEY not in caplog.text  # ... nor in any log line (urllib3's included)
+    assert KEY not in repr(vars(oracle)) + repr(vars(oracle.transport))
+
+
+@pytest.mark.parametrize("protocol", ["openai", "gemini"])
+def test_bad_key_fails_fast_without_leaking(server, monkeypatch, caplog, protocol):
+    caplog.set_level(logging.DEBUG)
+    wrong = "sk-WRONG-key-also-secret-123"
+    pairs, _ = make_pairs(12)
+    oracle = make_oracle(server, protocol, monkeypatch, key=wrong, max_retries=5)
+    start = time.monotonic()
+    with pytest.raises(FatalOracleError) as info:
+        oracle.label(pairs)
+    assert time.monotonic() - start < 2.0
+    assert server.counts["requests"] <= 4  # at most the requests already in flight
+    assert oracle.stats().get("retries", 0) == 0
+    text = "".join(traceback.format_exception(info.value)) + repr(info.value)
+    assert "\n" not in str(info.value) and ("401" in str(info.value) or "API key" in str(info.value))
+    for secret in (wrong, KEY):
+        assert secret not in text and secret not in caplog.text
+    sent = server.counts["requests"]
+    with pytest.raises(FatalOracleError):  # stays stopped, sends nothing more
+        oracle.label(pairs)
+    assert server.counts["requests"] == sent
+    oracle.close()
+
+
+@pytest.mark.parametrize("fault", ["403", "404"])
+def test_forbidden_or_missing_model_is_fatal(server, monkeypatch, fault):
+    server.inject(fault)
+    pairs, _ = make_pairs(1)
+    with make_oracle(server, "openai", monkeypatch, max_in_flight=1) as oracle:
+        with pytest.raises(FatalOracleError, match=fault):
+            oracle.label(pairs)
+    assert server.counts["requests"] == 1
+
+
+def test_retries_exhausted_is_minus_one_and_not_cached(server, monkeypatch, tmp_path):
+    pairs, expected = make_pairs(1)
+    server.inject("503", "503", "503")
+    with make_oracle(server, "openai", monkeypatch, tmp_path, max_retries=2) as oracle:
+        out = oracle.label(pairs)
+        assert out.labels.tolist() == [-1] and out.reasons == ("http_error",)
+        assert oracle.stats()["retries"] == 2
+    with LabelCache(tmp_path / "labels.sqlite") as cache:
+        assert len(cache) == 0  # a failure is not an answer: the next run asks again
+    with make_oracle(server, "openai", monkeypatch, tmp_path) as oracle:
+        assert oracle.label(pairs).labels.tolist() == expected.tolist()
+
+
+def test_rejected_request_skips_one_pair(server, monkeypatch):
+    pairs, expected = make_pairs(3)
+    server.inject("400")
+    with make_oracle(server, "openai", monkeypatch, max_in_flight=1, prompt="single_stage") as o:
+        out = o.label(pairs)
+        assert o.stats().get("retries", 0) == 0
+    assert out.reasons == ("rejected", "ok", "ok")
+    assert out.labels.tolist() == [-1, *expected[1:].tolist()]
+
+
+def test_bad_answers_are_counted_and_cached(server, monkeypatch, tmp_path):
+    pairs, expected = make_pairs(4)
+    server.inject("refusal", "truncated", "garbage")
+    with make_oracle(server, "gemini", monkeypatch, tmp_path, max_in_flight=1,
+                     prompt="single_stage") as oracle:
+        out = oracle.label(pairs)
+        stats = oracle.stats()
+    assert out.reasons == ("refusal", "truncated", "unparseable", "ok")
+    assert out.labels.tolist() == [-1, -1, -1, int(expected[3])]
+    assert stats["reason/refusal"] == stats["reason/truncated"] == stats["reason/unparseable"] == 1
+    with LabelCache(tmp_path / "labels.sqlite") as cache:
+        assert len(cache) == 4  # paid answers are kept even when they hold no label
+
+
+def test_retry_after_is_honoured(server, monkeypatch):
+    server.config = dataclasses.replace(server.config, retry_after_s=1.0)
+    server.inject("429")
+    pairs, expected = make_pairs(1)
+    with make_oracle(server, "openai", monkeypatch, prompt="single_stage") as oracle:
+        start = time.monotonic()
+        assert oracle.label(pairs).labels.tolist() == expected.tolist()
+        assert time.monotonic() - start >= 1.0  # Retry-After: 1, not the 10 ms backoff
+
+
+def test_requests_per_minute_and_in_flight_bound(server, monkeypatch):
+    pairs, expected = make_pairs(6)
+    with make_oracle(server, "openai", monkeypatch, prompt="single_stage", max_in_flight=6,
+                     requests_per_minute=600) as oracle:
+        start = time.monotonic()
+        np.testing.assert_array_equal(oracle.label(pairs).labels, expected)
+        assert time.monotonic() - start >= 0.5  # 6 requests at most 10/s: >= 5 gaps of 0.1 s
+    server.config = dataclasses.replace(server.config, latency_s=0.15)
+    with make_oracle(server, "openai", monkeypatch, prompt="single_stage", max_in_flight=3) as o:
+        o.label(make_pairs(9, seed=1)[0])
+    assert server.max_in_flight == 3
+
+
+def test_budget_is_a_hard_cap_and_cache_hits_are_free(server, monkeypatch, tmp_path):
+    pairs, expected = make_pairs(5)
+    with make_oracle(server, "openai", monkeypatch, tmp_path, prompt="single_stage",
+                     max_queries=3, max_in_flight=2) as oracle:
+        out = oracle.label(pairs)
+        assert oracle.queries_left == 0
+    assert sorted(out.reasons) == ["budget", "budget", "ok", "ok", "ok"]
+    assert server.counts["requests"] == 3
+    done = [i for i, r in enumerate(out.reasons) if r == "ok"]
+    with make_oracle(server, "openai", monkeypatch, tmp_path, prompt="single_stage",
+                     max_queries=0) as oracle:
+        again = oracle.label(pairs)
+    assert [again.labels[i] for i in done] == [expected[i] for i in done]
+    assert server.counts["requests"] == 3
+
+
+def test_order_swap_keeps_only_consistent_labels(server, monkeypatch):
+    pairs, expected = make_pairs(4)
+    with make_oracle(server, "openai", monkeypatch, prompt="single_stage", order_swap=True) as o:
+        out = o.label(pairs)
+    np.testing.assert_array_equal(out.labels, expected)  # "brighter" is order-consistent
+    assert server.counts["requests"] == 8
+    server.config = dataclasses.replace(server.config, answer="first")  # position bias
+    with make_oracle(server, "openai", monkeypatch, prompt="single_stage", order_swap=True) as o:
+        out = o.label(pairs)
+    assert out.labels.tolist() == [-1] * 4 and set(out.reasons) == {"inconsistent"}
