@@ -110,21 +110,37 @@ class Renderer:
             cfg.width, cfg.height, float(mj_model.cam_fovy[self.camera_id])
         )
         self._light = shading.unit(cfg.light_dir)
-        self.render = jax.jit(self._render)
-        self.render_batch = jax.jit(jax.vmap(self._render))
+        self._render_jit = jax.jit(self._render)
+        self._render_batch_jit = jax.jit(jax.vmap(self._render))
+
+    def render(self, data: mjx.Data) -> Image:
+        """Renders one frame. ``data``: one ``mjx.Data`` after kinematics and
+        ``mjx.camlight`` (only ``geom_xpos/xmat`` and ``cam_xpos/xmat`` are read).
+
+        Pure and jitted; composes with an outer ``jit`` or ``vmap``.
+        """
+        return self._render_jit(data)
+
+    def render_batch(self, data: mjx.Data) -> Image:
+        """``jax.vmap(self.render)`` over the leading axis of ``data``, jitted."""
+        return self._render_batch_jit(data)
 
     def rays(self, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
         """World-frame camera rays: (origin [3], unit directions [H, W, 3])."""
         c = self.camera_id
         return camera_lib.world_rays(data.cam_xpos[c], data.cam_xmat[c], self._local_dirs)
 
+    def _surface(self, fr: intersect.Frame, data: mjx.Data, origin: jax.Array, vec: jax.Array):
+        """Distance (inf if none), geom id (-1 if none), hit point and normal of one ray."""
+        dist, gid = intersect.cast(self._scene, fr, data, origin, vec)
+        point = origin + jnp.where(gid >= 0, dist, 0.0) * vec
+        normal = geometry.world_normal(data, self._table, gid, point, vec)
+        return dist, gid, point, normal
+
     def _pixel(self, fr: intersect.Frame, data: mjx.Data, origin: jax.Array, vec: jax.Array):
         """Colour (uint8 [3]), depth and geom id of one primary ray."""
         cfg = self.config
-        dist, gid = intersect.cast(self._scene, fr, data, origin, vec)
-        hit = gid >= 0
-        point = origin + jnp.where(hit, dist, 0.0) * vec
-        normal = geometry.world_normal(data, self._table, gid, point, vec)
+        dist, gid, point, normal = self._surface(fr, data, origin, vec)
         light = jnp.asarray(self._light)
         if cfg.shadows:
             shadow_dist, _ = intersect.cast(
@@ -138,16 +154,24 @@ class Renderer:
             colors[gid], normal, vec, light, lit,
             cfg.ambient, cfg.diffuse, cfg.specular, cfg.shininess,
         )
-        color = jnp.where(hit, color, colors[-1])
+        color = jnp.where(gid >= 0, color, colors[-1])
         return shading.to_uint8(color), dist, gid
 
-    def _render(self, data: mjx.Data) -> Image:
+    def _per_pixel(self, fn, data: mjx.Data):
+        """Maps ``fn(frame, data, origin, direction)`` over all pixels (origin unbatched)."""
         origin, dirs = self.rays(data)
-        h, w = self.config.height, self.config.width
         fr = intersect.frame(self._scene, data)  # per-image geom poses, shared by all rays
-        pixel = lambda o, v: self._pixel(fr, data, o, v)  # noqa: E731
-        rgb, depth, seg = jax.vmap(pixel, in_axes=(None, 0))(origin, dirs.reshape(h * w, 3))
-        return Image(rgb.reshape(h, w, 3), depth.reshape(h, w), seg.reshape(h, w))
+        out = jax.vmap(lambda v: fn(fr, data, origin, v))(dirs.reshape(-1, 3))
+        h, w = self.config.height, self.config.width
+        return jax.tree.map(lambda x: x.reshape((h, w) + x.shape[1:]), out)
+
+    def _render(self, data: mjx.Data) -> Image:
+        return Image(*self._per_pixel(self._pixel, data))
+
+    def normals(self, data: mjx.Data) -> jax.Array:
+        """World-frame unit surface normals [H, W, 3] facing the camera (for checks and
+        debugging; background pixels hold an arbitrary unit vector)."""
+        return self._per_pixel(self._surface, data)[3]
 
     def __repr__(self) -> str:
         c = self.config
