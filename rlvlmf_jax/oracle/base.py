@@ -22,6 +22,7 @@ import numpy as np
 FIRST = 0  # the goal is better achieved in image 1 (images_a)
 SECOND = 1  # the goal is better achieved in image 2 (images_b)
 NO_PREFERENCE = -1  # unsure / no difference / no usable answer
+EQUAL = 2  # equally good (scripted B-Pref "equal" teacher only); trained as P = 0.5
 
 
 class Reason:
@@ -41,6 +42,8 @@ class Reason:
     HTTP_ERROR = "http_error"  # retries exhausted on 429/5xx/timeouts/resets
     REJECTED = "rejected"  # the server refused this one request (HTTP 400 and kin)
     BUDGET = "budget"  # the query budget was spent; nothing was sent
+    EQUAL = "equal"  # scripted teacher: the two are too close to call (label EQUAL)
+    SKIP = "skip"  # scripted teacher: both segments too poor to judge (label -1)
 
 
 class PairBatch(NamedTuple):
@@ -73,7 +76,7 @@ class PairBatch(NamedTuple):
 class LabelBatch(NamedTuple):
     """Labels for a PairBatch, in the same order."""
 
-    labels: np.ndarray  # [N] int8 in {-1, 0, 1}
+    labels: np.ndarray  # [N] int8 in {-1, 0, 1}, or EQUAL (2) from a scripted "equal" teacher
     reasons: tuple[str, ...]  # [N] Reason codes
     texts: tuple[str, ...] | None = None  # [N] the VLM's analysis text, if any
 

@@ -53,10 +53,9 @@ class ReplayBuffer:
 
 
 def init(example: Transition, capacity: int) -> ReplayBuffer:
-    """Empty buffer shaped like ``example`` (one unbatched transition)."""
-    data = jax.tree.map(
-        lambda x: jnp.zeros((capacity,) + jnp.shape(x), jnp.asarray(x).dtype), example
-    )
+    """Empty buffer shaped like ``example``: one unbatched transition of arrays or
+    ``jax.ShapeDtypeStruct`` leaves."""
+    data = jax.tree.map(lambda x: jnp.zeros((capacity,) + tuple(x.shape), x.dtype), example)
     zero = jnp.zeros((), jnp.int32)
     return ReplayBuffer(data=data, insert_pos=zero, size=zero)
 

@@ -1,0 +1,280 @@
+"""Renderer checks against independent references: MuJoCo's C ray caster
+(``mj_multiRay``: geom id, distance and normal per pixel), analytic Lambert
+shading in numpy, and the renderer's own unbatched path.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from rlvlmf_jax.render import Image, RenderConfig, Renderer
+
+CARTPOLE = """
+<mujoco>
+  <option><flag contact="disable"/></option>
+  <asset>
+    <material name="floor" rgba="0.8 0.82 0.85 1"/>
+    <material name="cart" rgba="0.1 0.1 0.1 1"/>
+    <material name="pole" rgba="0.55 0.33 0.15 1"/>
+  </asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="0 0 1" material="floor"/>
+    <geom name="rail" type="capsule" fromto="-2.4 0.12 1 2.4 0.12 1" size="0.025"/>
+    <body name="cart" pos="0 0 1">
+      <joint name="slider" type="slide" axis="1 0 0"/>
+      <geom name="cart" type="box" size="0.25 0.12 0.12" material="cart"/>
+      <camera name="track" mode="track" pos="0 -4.2 0.45" xyaxes="1 0 0 0 0.05 1" fovy="40"/>
+      <body name="pole" pos="0 -0.16 0">
+        <joint name="hinge" type="hinge" axis="0 1 0"/>
+        <geom name="pole" type="capsule" fromto="0 0 0 0 0 1" size="0.04" material="pole"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+# Every primitive at an odd pose, a finite plane, a free body (cylinder + box) to
+# move, a sphere in group 2 for the hidden-group tests. {asset} and {mat} switch
+# materials on or off; {extra} adds a mesh to the material-free variant.
+PRIMITIVES = """
+<mujoco>
+  <option><flag contact="disable"/></option>
+  {asset}
+  <worldbody>
+    <geom name="floor" type="plane" size="2.5 2 0.1" rgba="0.7 0.7 0.7 1" {mat}/>
+    <geom name="sphere" type="sphere" size="0.3" pos="-1.1 0 0.5" rgba="0.8 0.2 0.2 1"/>
+    <geom name="capsule" type="capsule" size="0.15 0.3" pos="-0.4 0.6 0.6" euler="30 60 0"
+          rgba="0.2 0.8 0.2 1" {mat}/>
+    <geom name="ellipsoid" type="ellipsoid" size="0.4 0.2 0.25" pos="0.45 -0.4 0.5"
+          euler="0 45 20" rgba="0.2 0.2 0.8 1"/>
+    <geom name="cylinder" type="cylinder" size="0.2 0.35" pos="1.3 0.3 0.6" euler="70 10 30"
+          rgba="0.8 0.8 0.2 1"/>
+    <geom name="box" type="box" size="0.3 0.15 0.2" pos="0.3 0.9 0.3" euler="15 25 35"
+          rgba="0.8 0.2 0.8 1"/>
+    <geom name="ghost" type="box" size="0.2 0.2 0.2" pos="0 -1 0.3" rgba="1 1 1 0"/>
+    <geom name="hidden" type="sphere" size="0.35" pos="-0.2 -0.9 0.5" group="2"
+          rgba="0.2 0.8 0.8 1"/>
+    {extra}
+    <body name="free" pos="0.2 0.2 1.3">
+      <freejoint/>
+      <geom name="free_cyl" type="cylinder" size="0.12 0.3" euler="90 0 0" rgba="0.9 0.5 0.1 1"/>
+      <geom name="free_box" type="box" size="0.1 0.1 0.1" pos="0 0 0.2" rgba="0.1 0.5 0.9 1"/>
+    </body>
+    <camera name="cam" pos="0.3 -3.6 2.6" xyaxes="1 0 0 0 0.6 0.8" fovy="50"/>
+  </worldbody>
+</mujoco>
+"""
+MATERIALS = dict(asset='<asset><material name="m" rgba="0.6 0.4 0.3 1"/></asset>', mat='material="m"', extra="")
+MESH = '<geom name="tet" type="mesh" mesh="tet" pos="-1.6 -0.8 0.3" rgba="0.5 0.9 0.5 1"/>'
+NO_MATERIALS = dict(
+    asset='<asset><mesh name="tet" vertex="0 0 0  0.5 0 0  0 0.5 0  0 0 0.5"/></asset>',
+    mat="", extra=MESH,
+)
+FREE_QPOS = np.array([0.25, 0.1, 1.2, 0.9, 0.3, -0.2, 0.25])
+PRIMITIVE_TYPES = {int(t) for t in (0, 2, 3, 4, 5, 6)}  # plane .. box, mjtGeom values
+
+
+def _model(xml: str) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def _prims(materials: bool = True) -> mujoco.MjModel:
+    return _model(PRIMITIVES.format(**(MATERIALS if materials else NO_MATERIALS)))
+
+
+def _data(m: mujoco.MjModel, qpos) -> tuple[mjx.Data, mujoco.MjData]:
+    """The same state as mjx data (kinematics + camlight) and C data (mj_forward)."""
+    mx = mjx.put_model(m)
+    d = mjx.make_data(mx).replace(qpos=jnp.asarray(qpos, jnp.float32))
+    d = mjx.camlight(mx, mjx.kinematics(mx, d))
+    md = mujoco.MjData(m)
+    md.qpos[:] = qpos
+    mujoco.mj_forward(m, md)
+    return d, md
+
+
+def _c_cast(m, md, r: Renderer, d: mjx.Data):
+    """MuJoCo C's geom id, distance and normal for the renderer's own camera rays."""
+    origin, dirs = (np.asarray(x, np.float64) for x in r.rays(d))
+    n = dirs.shape[0] * dirs.shape[1]
+    gid, dist, nrm = np.zeros(n, np.int32), np.zeros(n), np.zeros(3 * n)
+    group = np.asarray(r.geomgroup, np.uint8)
+    mujoco.mj_multiRay(m, md, origin, dirs.reshape(-1), group, 1, -1, gid, dist, nrm, n, mujoco.mjMAXVAL)
+    shape = dirs.shape[:2]
+    return gid.reshape(shape), dist.reshape(shape), nrm.reshape(shape + (3,))
+
+
+@pytest.mark.parametrize(
+    "scene", ["cartpole", "primitives", "primitives_no_material"]
+)
+def test_matches_mujoco_c_ray_caster(scene):
+    """Geom id per pixel, depth and normals agree with ``mj_multiRay``."""
+    if scene == "cartpole":
+        m, qpos, cam, size = _model(CARTPOLE), [0.3, 0.5], "track", (48, 40)
+    else:
+        m, qpos, cam, size = _prims(scene == "primitives"), FREE_QPOS, "cam", (64, 48)
+    d, md = _data(m, qpos)
+    r = Renderer(m, width=size[0], height=size[1], camera=cam, shadows=False)
+    img = r.render(d)
+    assert img.rgb.shape == (size[1], size[0], 3) and img.rgb.dtype == jnp.uint8
+    seg, depth = np.asarray(img.segmentation), np.asarray(img.depth)
+    c_gid, c_dist, c_nrm = _c_cast(m, md, r, d)
+    agree = seg == c_gid
+    print(f"{scene}: geom id agreement {agree.mean():.4f}")
+    assert agree.mean() >= 0.99
+    hit = agree & (seg >= 0)
+    np.testing.assert_allclose(depth[hit], c_dist[hit], rtol=1e-4, atol=1e-4)
+    assert np.all(np.isinf(depth[seg < 0]))
+    cos = (np.asarray(r.normals(d))[hit] * c_nrm[hit]).sum(-1)  # both face the camera
+    print(f"{scene}: normals within 2.6 deg on {np.mean(cos > 0.999):.4f} of hit pixels")
+    assert np.mean(cos > 0.999) >= 0.99, np.sort(cos)[:10]
+    if scene != "cartpole":  # the scene really shows every primitive (and the mesh)
+        seen = set(m.geom_type[np.unique(seg[seg >= 0])].tolist())
+        assert PRIMITIVE_TYPES <= seen
+        if scene == "primitives_no_material":
+            assert m.nmat == 0 and int(mujoco.mjtGeom.mjGEOM_MESH) in seen
+        ghost = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ghost")
+        assert not np.any(seg == ghost)  # alpha 0: invisible
+
+
+def test_hidden_group_not_drawn_and_casts_no_shadow():
+    """A hidden geom is absent from every output; what was behind it shows instead."""
+    m = _prims()
+    d, md = _data(m, FREE_QPOS)
+    hid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "hidden")
+    shown = Renderer(m, width=48, height=40, camera="cam", shadows=True)
+    hidden = Renderer(m, width=48, height=40, camera="cam", hidden_groups=(2,), shadows=True)
+    seg_shown = np.asarray(shown.render(d).segmentation)
+    img = hidden.render(d)
+    seg = np.asarray(img.segmentation)
+    was = seg_shown == hid
+    assert was.sum() > 20 and not np.any(seg == hid)
+    c_gid, _, _ = _c_cast(m, md, hidden, d)
+    assert np.all(seg[was] == c_gid[was]) and np.all(seg[was] >= 0)
+    # The same picture, shadows included, as a model where that geom does not exist.
+    m_gone = _prims()
+    m_gone.geom_rgba[hid, 3] = 0.0
+    gone = Renderer(m_gone, width=48, height=40, camera="cam", shadows=True)
+    np.testing.assert_array_equal(np.asarray(gone.render(d).rgb), np.asarray(img.rgb))
+
+
+SPHERE = """
+<mujoco>
+  <option><flag contact="disable"/></option>
+  <worldbody>
+    <body pos="0 0 0"><freejoint/><geom type="sphere" size="0.5" rgba="0.9 0.6 0.3 1"/></body>
+    <camera name="cam" pos="0 -3 0" xyaxes="1 0 0 0 0 1" fovy="30"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_lambert_shading_matches_numpy():
+    """Sphere pixels equal base * (ambient + diffuse * max(n.l, 0)) from the hit point."""
+    m = _model(SPHERE)
+    d, _ = _data(m, [0, 0, 0, 1, 0, 0, 0])
+    light = np.array([0.6, -0.5, 0.6])
+    r = Renderer(m, width=40, height=40, camera="cam", shadows=False, specular=0.0,
+                 light_dir=tuple(light), ambient=0.2, diffuse=0.8)
+    img = r.render(d)
+    seg, depth, rgb = (np.asarray(x) for x in (img.segmentation, img.depth, img.rgb))
+    on = seg == 0
+    origin, dirs = (np.asarray(x) for x in r.rays(d))
+    n = origin + depth[on][:, None] * dirs[on]  # centre at 0, radius 0.5
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    n_dot_l = np.maximum(n @ (light / np.linalg.norm(light)), 0.0)
+    want = np.array([0.9, 0.6, 0.3]) * (0.2 + 0.8 * n_dot_l[:, None])
+    got = rgb[on].astype(np.float64) / 255.0
+    assert on.sum() > 200
+    np.testing.assert_allclose(got, want, atol=1.01 / 255)
+    assert np.corrcoef(got[:, 0], n_dot_l)[0, 1] > 0.9
+
+
+SHADOW = """
+<mujoco>
+  <option><flag contact="disable"/></option>
+  <worldbody>
+    <geom name="floor" type="plane" size="0 0 1" rgba="0.8 0.8 0.8 1"/>
+    <body pos="0 0 1"><freejoint/><geom name="box" type="box" size="0.4 0.4 0.1" rgba="0.3 0.3 0.9 1"/></body>
+    <camera name="cam" pos="0 -3 3" xyaxes="1 0 0 0 0.6 0.8" fovy="60"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_shadows_darken_the_floor_under_a_box():
+    """With the light straight above, floor points under the box get ambient only."""
+    m = _model(SHADOW)
+    d, _ = _data(m, [0, 0, 1, 1, 0, 0, 0])
+    kw = dict(width=48, height=48, camera="cam", light_dir=(0.0, 0.0, 1.0), specular=0.0)
+    lit_img = Renderer(m, shadows=False, **kw).render(d)
+    r = Renderer(m, shadows=True, **kw)
+    img = r.render(d)
+    floor = np.asarray(img.segmentation) == 0
+    origin, dirs = (np.asarray(x) for x in r.rays(d))
+    hit = origin + np.asarray(img.depth)[..., None] * dirs
+    under = floor & np.all(np.abs(hit[..., :2]) < 0.38, axis=-1)
+    away = floor & np.any(np.abs(hit[..., :2]) > 0.42, axis=-1)
+    rgb, rgb_lit = np.asarray(img.rgb).astype(int), np.asarray(lit_img.rgb).astype(int)
+    assert under.sum() > 20
+    ambient_only = round(0.8 * RenderConfig().ambient * 255)
+    assert np.all(np.abs(rgb[under] - ambient_only) <= 1)
+    assert np.all(rgb_lit[under] > rgb[under] + 50)
+    np.testing.assert_array_equal(rgb[away], rgb_lit[away])
+    assert rgb[floor].mean() < rgb_lit[floor].mean()
+
+
+def test_batch_equals_single_calls_without_retrace():
+    """render_batch == stacked single renders; a second batch reuses the compile."""
+    m = _prims()
+    r = Renderer(m, width=32, height=24, camera="cam")
+    datas = []
+    for i in range(3):
+        q = FREE_QPOS + np.r_[0.1 * i, -0.05 * i, 0.0, 0.0, 0.2 * i, 0.0, 0.0]
+        q[3:] /= np.linalg.norm(q[3:])
+        datas.append(_data(m, q)[0])
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *datas)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def run(b):
+        return r.render_batch(b)
+
+    out = run(batch)
+    for i, d in enumerate(datas):
+        one = r.render(d)
+        for a, b in zip(jax.tree.map(lambda x: x[i], out), one):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.array_equal(np.asarray(out.rgb[0]), np.asarray(out.rgb[2]))
+    vm = jax.vmap(r.render)(batch)
+    np.testing.assert_array_equal(np.asarray(vm.rgb), np.asarray(out.rgb))
+    run(jax.tree.map(lambda x: x[::-1], batch))  # no second trace
+    # The renderer works as a jit static argument.
+    f = jax.jit(lambda rr, dd: rr.render(dd).segmentation, static_argnums=0)
+    np.testing.assert_array_equal(np.asarray(f(r, datas[0])), np.asarray(out.segmentation[0]))
+
+
+def test_background_pixels_have_the_background_colour():
+    m = _model(SPHERE)
+    d, _ = _data(m, [0, 0, 0, 1, 0, 0, 0])
+    bg = (0.1, 0.25, 0.9)
+    img: Image = Renderer(m, width=32, height=32, camera=0, background=bg).render(d)
+    seg = np.asarray(img.segmentation)
+    assert (seg < 0).sum() > 100
+    want = np.round(np.asarray(bg) * 255).astype(np.uint8)
+    assert np.all(np.asarray(img.rgb)[seg < 0] == want)
+    assert np.all(np.isinf(np.asarray(img.depth)[seg < 0]))
+
+
+def test_bad_arguments_are_refused():
+    m = _model(SPHERE)
+    with pytest.raises(ValueError):
+        Renderer(m, camera="nope")
+    with pytest.raises(ValueError):
+        Renderer(m, camera="cam", hidden_groups=(7,))
