@@ -4,7 +4,10 @@ The question it answers: does the client keep ``in_flight`` requests busy all th
 so that throughput is ``in_flight / latency`` (the target, within 10%) whatever the
 model's latency? The mock server runs in its own process (``rlvlmf mock-vlm``) so the
 client's threads and the server's do not share a GIL. Every label is a fresh pair (no
-cache hits) and is committed to a fresh SQLite cache, as in a real run. The
+cache hits; 64x64 noise images, the most expensive to encode) and is committed to a
+fresh SQLite cache, as in a real run. Each configuration first labels one untimed wave
+(``in_flight`` pairs) so worker threads and keep-alive connections exist, as they do
+after a training run's first session; then ``waves`` waves are timed. The
 single-stage prompt makes one HTTP call per label; the two-stage rows make two in a
 row, so their target is ``in_flight / (2 * latency)``.
 
@@ -43,8 +46,9 @@ def measure(url: str, latency: float, in_flight: int, waves: int, prompt: str, s
     calls = 2 if prompt == "two_stage" else 1
     n = in_flight * waves
     rng = np.random.default_rng(seed)
-    pairs = PairBatch(rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8),
-                      rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8))
+    warm, pairs = (PairBatch(rng.integers(0, 256, (k, 64, 64, 3), dtype=np.uint8),
+                             rng.integers(0, 256, (k, 64, 64, 3), dtype=np.uint8))
+                   for k in (in_flight, n))
     with tempfile.TemporaryDirectory() as tmp:
         cfg = OracleConfig(
             backend=BackendConfig(name="mock", base_url=url + "/v1", model="mock",
@@ -52,6 +56,7 @@ def measure(url: str, latency: float, in_flight: int, waves: int, prompt: str, s
             prompt=prompt, max_in_flight=in_flight, cache_path=str(Path(tmp) / "c.sqlite"),
             timeout_s=30.0)
         with VLMOracle(cfg, "to balance the brown pole on the black cart to be upright") as oracle:
+            oracle.label(warm)  # untimed: starts the threads and opens the connections
             start = time.perf_counter()
             out = oracle.label(pairs)
             elapsed = time.perf_counter() - start

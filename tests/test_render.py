@@ -17,7 +17,7 @@ from rlvlmf_jax.render import Image, RenderConfig, Renderer
 
 CARTPOLE = """
 <mujoco>
-  <option><flag contact="disable"/></option>
+  <default><geom contype="0" conaffinity="0"/></default>
   <asset>
     <material name="floor" rgba="0.8 0.82 0.85 1"/>
     <material name="cart" rgba="0.1 0.1 0.1 1"/>
@@ -44,7 +44,7 @@ CARTPOLE = """
 # materials on or off; {extra} adds a mesh to the material-free variant.
 PRIMITIVES = """
 <mujoco>
-  <option><flag contact="disable"/></option>
+  <default><geom contype="0" conaffinity="0"/></default>
   {asset}
   <worldbody>
     <geom name="floor" type="plane" size="2.5 2 0.1" rgba="0.7 0.7 0.7 1" {mat}/>
@@ -166,7 +166,7 @@ def test_hidden_group_not_drawn_and_casts_no_shadow():
 
 SPHERE = """
 <mujoco>
-  <option><flag contact="disable"/></option>
+  <default><geom contype="0" conaffinity="0"/></default>
   <worldbody>
     <body pos="0 0 0"><freejoint/><geom type="sphere" size="0.5" rgba="0.9 0.6 0.3 1"/></body>
     <camera name="cam" pos="0 -3 0" xyaxes="1 0 0 0 0 1" fovy="30"/>
@@ -198,7 +198,7 @@ def test_lambert_shading_matches_numpy():
 
 SHADOW = """
 <mujoco>
-  <option><flag contact="disable"/></option>
+  <default><geom contype="0" conaffinity="0"/></default>
   <worldbody>
     <geom name="floor" type="plane" size="0 0 1" rgba="0.8 0.8 0.8 1"/>
     <body pos="0 0 1"><freejoint/><geom name="box" type="box" size="0.4 0.4 0.1" rgba="0.3 0.3 0.9 1"/></body>

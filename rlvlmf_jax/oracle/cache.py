@@ -94,47 +94,89 @@ class LabelRecord:
 _COLUMNS = [f.name for f in dataclasses.fields(LabelRecord)]
 
 
+class _Pending:
+    """One transaction's statements waiting for a group commit."""
+
+    __slots__ = ("statements", "done")
+
+    def __init__(self, statements: list[tuple[str, tuple]]):
+        self.statements, self.done = statements, False
+
+
 class LabelCache:
-    """A thread-safe handle on one cache file."""
+    """A thread-safe handle on one cache file.
+
+    Writes use group commit: threads that arrive while a commit is being fsynced queue
+    their rows, and the next writer commits all of them in one transaction. Each ``put``
+    still returns only after its own rows are durable, but 64 threads share one fsync
+    instead of waiting for 64 in turn (~5 ms each on an ordinary disk). Reads go through
+    a second connection, so they never wait behind an fsync.
+    """
 
     def __init__(self, path: str | Path, store_images: bool = True):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.store_images = store_images
-        self._lock = threading.Lock()
-        self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None,
-                                   timeout=30.0)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=FULL")
-        self._db.executescript(SCHEMA)
+        self._wlock, self._rlock, self._qlock = threading.Lock(), threading.Lock(), threading.Lock()
+        self._queue: list[_Pending] = []
+        self._wdb = self._connect()
+        self._wdb.executescript(SCHEMA)
+        self._rdb = self._connect()
+
+    def _connect(self) -> sqlite3.Connection:
+        db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None,
+                             timeout=30.0)
+        db.execute("PRAGMA journal_mode=WAL")
+        db.execute("PRAGMA synchronous=FULL")
+        return db
+
+    def _read(self, sql: str, args=()) -> list:
+        with self._rlock:
+            return self._rdb.execute(sql, args).fetchall()
+
+    def _write(self, statements: list[tuple[str, tuple]]) -> None:
+        """Commits ``statements`` atomically (with whatever else is queued); durable on return."""
+        mine = _Pending(statements)
+        with self._qlock:
+            self._queue.append(mine)
+        with self._wlock:
+            if mine.done:  # an earlier writer committed it along with its own
+                return
+            with self._qlock:
+                batch, self._queue = self._queue, []
+            try:
+                self._wdb.execute("BEGIN IMMEDIATE")
+                for item in batch:
+                    for sql, args in item.statements:
+                        self._wdb.execute(sql, args)
+                self._wdb.execute("COMMIT")
+            except BaseException:
+                if self._wdb.in_transaction:
+                    self._wdb.execute("ROLLBACK")
+                with self._qlock:  # the others retry their own commit
+                    self._queue[:0] = [item for item in batch if item is not mine]
+                raise
+            for item in batch:
+                item.done = True
 
     # ------------------------------------------------------------------ labels
     def get(self, key: str) -> LabelRecord | None:
-        with self._lock:
-            row = self._db.execute(
-                f"SELECT {', '.join(_COLUMNS)} FROM labels WHERE key = ?", (key,)
-            ).fetchone()
-        return self._record(row) if row else None
+        rows = self._read(f"SELECT {', '.join(_COLUMNS)} FROM labels WHERE key = ?", (key,))
+        return self._record(rows[0]) if rows else None
 
     def put(self, record: LabelRecord, images: dict[str, Image] | None = None) -> None:
         """Commits the record (and its images) in one transaction; durable on return."""
         values = dataclasses.asdict(record)
         values["responses"] = json.dumps(record.responses)
         values["created"] = record.created or time.time()
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                if self.store_images:
-                    for sha, img in (images or {}).items():
-                        self._db.execute("INSERT OR IGNORE INTO images VALUES (?, ?, ?)",
-                                         (sha, img.mime, img.data))
-                marks = ", ".join("?" * len(_COLUMNS))
-                self._db.execute(f"INSERT OR REPLACE INTO labels ({', '.join(_COLUMNS)}) "
-                                 f"VALUES ({marks})", [values[c] for c in _COLUMNS])
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
+        statements = []
+        if self.store_images:
+            statements += [("INSERT OR IGNORE INTO images VALUES (?, ?, ?)", (sha, i.mime, i.data))
+                           for sha, i in (images or {}).items()]
+        marks = ", ".join("?" * len(_COLUMNS))
+        statements.append((f"INSERT OR REPLACE INTO labels ({', '.join(_COLUMNS)}) VALUES ({marks})",
+                           tuple(values[c] for c in _COLUMNS)))
+        self._write(statements)
 
     def records(self, kind: str | None = None, goal: str | None = None,
                 model: str | None = None) -> Iterator[LabelRecord]:
@@ -147,13 +189,10 @@ class LabelCache:
         sql = f"SELECT {', '.join(_COLUMNS)} FROM labels"
         if where:
             sql += " WHERE " + " AND ".join(where)
-        with self._lock:
-            rows = self._db.execute(sql + " ORDER BY created, rowid", args).fetchall()
-        return (self._record(r) for r in rows)
+        return (self._record(r) for r in self._read(sql + " ORDER BY created, rowid", args))
 
     def __len__(self) -> int:
-        with self._lock:
-            return int(self._db.execute("SELECT COUNT(*) FROM labels").fetchone()[0])
+        return int(self._read("SELECT COUNT(*) FROM labels")[0][0])
 
     @staticmethod
     def _record(row) -> LabelRecord:
@@ -163,38 +202,31 @@ class LabelCache:
 
     # ------------------------------------------------------------------- calls
     def get_call(self, key: str) -> dict | None:
-        with self._lock:
-            row = self._db.execute(
-                "SELECT text, finish, tokens_in, tokens_out, latency_s FROM calls WHERE key = ?",
-                (key,),
-            ).fetchone()
-        if row is None:
+        rows = self._read(
+            "SELECT text, finish, tokens_in, tokens_out, latency_s FROM calls WHERE key = ?", (key,))
+        if not rows:
             return None
-        return dict(zip(("text", "finish", "tokens_in", "tokens_out", "latency_s"), row))
+        return dict(zip(("text", "finish", "tokens_in", "tokens_out", "latency_s"), rows[0]))
 
     def put_call(self, key: str, model: str, text: str | None, finish: str | None,
                  tokens_in: int, tokens_out: int, latency_s: float, raw: object) -> None:
-        with self._lock:
-            self._db.execute(
-                "INSERT OR REPLACE INTO calls VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (key, model, text, finish, tokens_in, tokens_out, latency_s, json.dumps(raw),
-                 time.time()),
-            )
+        self._write([("INSERT OR REPLACE INTO calls VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                       (key, model, text, finish, tokens_in, tokens_out, latency_s,
+                        json.dumps(raw), time.time()))])
 
     # ------------------------------------------------------------------ images
     def get_image(self, sha: str) -> Image | None:
-        with self._lock:
-            row = self._db.execute("SELECT data, mime FROM images WHERE sha = ?", (sha,)).fetchone()
-        return Image(bytes(row[0]), row[1]) if row else None
+        rows = self._read("SELECT data, mime FROM images WHERE sha = ?", (sha,))
+        return Image(bytes(rows[0][0]), rows[0][1]) if rows else None
 
     def put_images(self, images: dict[str, Image]) -> None:
-        with self._lock:
-            self._db.executemany("INSERT OR IGNORE INTO images VALUES (?, ?, ?)",
-                                 [(s, i.mime, i.data) for s, i in images.items()])
+        self._write([("INSERT OR IGNORE INTO images VALUES (?, ?, ?)", (s, i.mime, i.data))
+                     for s, i in images.items()])
 
     def close(self) -> None:
-        with self._lock:
-            self._db.close()
+        with self._wlock, self._rlock:
+            self._wdb.close()
+            self._rdb.close()
 
     def __enter__(self) -> LabelCache:
         return self

@@ -27,10 +27,10 @@ from rlvlmf_jax.reward.trainer import RewardState
 def predict(state: RewardState, frames: jax.Array, chunk_size: int | None = None) -> jax.Array:
     """Every member's reward: ``[..., h, w, 3] -> [M, ...]`` (tanh range ``[-1, 1]``)."""
     if chunk_size is None:
-        return apply_ensemble(state.net, state.params, frames)
+        return apply_ensemble(state.net, state.params, frames, mode=state.member_mode)
     lead = frames.shape[:-3]
     flat = frames.reshape((-1,) + frames.shape[-3:])
-    per_frame = jax.lax.map(lambda x: apply_ensemble(state.net, state.params, x), flat,
+    per_frame = jax.lax.map(lambda x: apply_ensemble(state.net, state.params, x, mode=state.member_mode), flat,
                             batch_size=chunk_size)  # [N, M]
     return per_frame.T.reshape((state.n_members,) + lead)
 

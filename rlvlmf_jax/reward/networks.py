@@ -16,13 +16,14 @@ Both accept any leading batch shape (``[..., h, w, 3]`` -> ``[...]``). uint8 inp
 scaled to ``[0, 1]``; floating input is taken to be in ``[0, 1]`` already.
 
 Ensembles: :func:`init_ensemble` vmaps ``init`` over one key per member, and
-:func:`apply_ensemble` vmaps ``apply`` over the stacked params, giving ``[M, ...]``.
+:func:`apply_ensemble` maps ``apply`` over the stacked params, giving ``[M, ...]``
+(vmapped, or unrolled over members on the CPU where that is faster: :func:`map_members`).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import flax.linen as nn
 import jax
@@ -141,12 +142,39 @@ def init_ensemble(net: nn.Module, key: jax.Array, n_members: int,
     return jax.vmap(lambda k: net.init(k, dummy)["params"])(keys)
 
 
+def map_members(fn: Callable, params: Any, *args: Any, in_axes: Sequence[int | None] = (),
+                mode: str = "vmap") -> Any:
+    """``fn(params[m], *args_m)`` for every member ``m``, outputs stacked on axis 0.
+
+    ``in_axes[i]`` is 0 when ``args[i]`` carries the member axis, None when shared.
+    ``mode="vmap"`` vmaps over members (batched convs, one kernel per layer);
+    ``mode="unroll"`` traces one copy per member and stacks the results. Both give the
+    same numbers; on XLA:CPU the vmapped (grouped) convolutions and their gradients are
+    several times slower than the unrolled ones, hence :func:`default_member_mode`.
+    """
+    in_axes = tuple(in_axes) + (None,) * (len(args) - len(tuple(in_axes)))
+    if mode == "vmap":
+        return jax.vmap(fn, in_axes=(0,) + in_axes)(params, *args)
+    if mode != "unroll":
+        raise ValueError(f"member mode must be 'vmap' or 'unroll', got {mode!r}")
+    n = jax.tree_util.tree_leaves(params)[0].shape[0]
+    take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
+    outs = [fn(take(params, i), *[take(a, i) if ax == 0 else a for a, ax in zip(args, in_axes)])
+            for i in range(n)]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
+
+
+def default_member_mode() -> str:
+    """``"unroll"`` on the CPU backend, ``"vmap"`` elsewhere (GPU/TPU)."""
+    return "unroll" if jax.default_backend() == "cpu" else "vmap"
+
+
 def apply_ensemble(net: nn.Module, params: Any, frames: jax.Array,
-                   per_member: bool = False) -> jax.Array:
+                   per_member: bool = False, mode: str = "vmap") -> jax.Array:
     """Rewards of every member: ``[..., h, w, 3] -> [M, ...]``.
 
     With ``per_member=True`` the frames carry the member axis too
     (``[M, ..., h, w, 3]``) and member ``m`` scores ``frames[m]`` only.
     """
     apply = lambda p, x: net.apply({"params": p}, x)  # noqa: E731
-    return jax.vmap(apply, in_axes=(0, 0 if per_member else None))(params, frames)
+    return map_members(apply, params, frames, in_axes=(0 if per_member else None,), mode=mode)

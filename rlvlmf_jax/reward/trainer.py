@@ -25,7 +25,8 @@ from flax import struct
 
 from rlvlmf_jax.reward.losses import (PreferenceBatch, ScoreBatch, bradley_terry_loss,
                                       score_regression_loss)
-from rlvlmf_jax.reward.networks import init_ensemble, make_network
+from rlvlmf_jax.reward.networks import (default_member_mode, init_ensemble, make_network,
+                                        map_members)
 
 Batch = PreferenceBatch | ScoreBatch
 
@@ -38,6 +39,7 @@ class RewardState(struct.PyTreeNode):
     step: jax.Array  # int32 [], optimizer steps taken
     net: nn.Module = struct.field(pytree_node=False)  # maps [..., h, w, 3] -> [...]
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
+    member_mode: str = struct.field(pytree_node=False, default="vmap")  # see map_members
 
     @property
     def n_members(self) -> int:
@@ -64,13 +66,20 @@ class ScoreDataset(NamedTuple):
 def create_reward_state(key: jax.Array, image_shape: Sequence[int], *,
                         network: str | nn.Module = "cnn", n_members: int = 3,
                         learning_rate: float = 3e-4,
-                        optimizer: optax.GradientTransformation | None = None) -> RewardState:
-    """Initialise an ensemble of ``n_members`` nets (one key each) and Adam(lr 3e-4)."""
+                        optimizer: optax.GradientTransformation | None = None,
+                        member_mode: str | None = None) -> RewardState:
+    """Initialise an ensemble of ``n_members`` nets (one key each) and Adam(lr 3e-4).
+
+    ``network``: ``"cnn"`` (the authors' CNN), ``"resnet18"`` or any flax module mapping
+    ``[..., h, w, 3]`` to ``[...]``. ``optimizer`` replaces Adam(``learning_rate``).
+    ``member_mode``: ``"vmap"`` or ``"unroll"`` (default: :func:`default_member_mode`).
+    """
     net = make_network(network) if isinstance(network, str) else network
     params = init_ensemble(net, key, n_members, image_shape)
     tx = optimizer if optimizer is not None else optax.adam(learning_rate)
     return RewardState(params=params, opt_state=tx.init(params),
-                       step=jnp.zeros((), jnp.int32), net=net, tx=tx)
+                       step=jnp.zeros((), jnp.int32), net=net, tx=tx,
+                       member_mode=member_mode or default_member_mode())
 
 
 def _member_loss(net: nn.Module, params: Any, batch: Batch) -> tuple[jax.Array, dict]:
@@ -95,11 +104,11 @@ def _is_per_member(batch: Batch) -> bool:
 
 def _update(state: RewardState, batch: Batch) -> tuple[RewardState, dict, dict]:
     """One Adam step on every member; also returns the per-member stats ``[M]``."""
-    in_axes = (0, 0 if _is_per_member(batch) else None)
+    in_axes = (0 if _is_per_member(batch) else None,)
 
     def total_loss(params):
-        losses, stats = jax.vmap(lambda p, b: _member_loss(state.net, p, b),
-                                 in_axes=in_axes)(params, batch)
+        losses, stats = map_members(lambda p, b: _member_loss(state.net, p, b), params,
+                                    batch, in_axes=in_axes, mode=state.member_mode)
         return losses.sum(), stats
 
     grads, stats = jax.grad(total_loss, has_aux=True)(state.params)
