@@ -7,18 +7,19 @@ client's threads and the server's do not share a GIL. Every label is a fresh pai
 cache hits; 64x64 noise images, the most expensive to encode) and is committed to a
 fresh SQLite cache, as in a real run. Each configuration first labels one untimed wave
 (``in_flight`` pairs) so worker threads and keep-alive connections exist, as they do
-after a training run's first session; then ``waves`` waves are timed. The
+after a training run's first session; then about ``--seconds`` of waves are timed. The
 single-stage prompt makes one HTTP call per label; the two-stage rows make two in a
 row, so their target is ``in_flight / (2 * latency)``.
 
-    python benchmarks/oracle_throughput.py            # full grid, about a minute
-    python benchmarks/oracle_throughput.py --waves 2  # quicker, noisier
+    python benchmarks/oracle_throughput.py               # full grid, about 2 minutes
+    python benchmarks/oracle_throughput.py --seconds 2   # quicker, noisier
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import subprocess
@@ -35,14 +36,26 @@ from rlvlmf_jax.oracle.vlm import VLMOracle
 
 
 def start_server(latency: float) -> tuple[subprocess.Popen, str]:
-    cmd = [sys.executable, "-m", "rlvlmf_jax.cli", "mock-vlm", "--port", "0",
-           "--latency", str(latency), "--answer", "brighter"]
+    cmd = [sys.executable, "-m", "rlvlmf_jax.oracle.mock_server", "--port", "0",
+           "--latency", str(latency), "--answer", "random"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    line = proc.stdout.readline()  # "mock VLM listening on http://127.0.0.1:PORT ..."
-    return proc, line.split()[4]
+    for line in proc.stdout:  # "mock VLM listening on http://127.0.0.1:PORT ..."
+        if line.startswith("mock VLM listening on"):
+            return proc, line.split()[4]
+    raise RuntimeError("the mock server did not start")
 
 
-def measure(url: str, latency: float, in_flight: int, waves: int, prompt: str, seed: int) -> dict:
+def server_cpu_s(proc: subprocess.Popen) -> float:
+    """CPU seconds the mock server process has used (Linux /proc; 0 elsewhere)."""
+    try:
+        fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
+def measure(proc: subprocess.Popen, url: str, latency: float, in_flight: int, waves: int,
+            prompt: str, seed: int) -> dict:
     calls = 2 if prompt == "two_stage" else 1
     n = in_flight * waves
     rng = np.random.default_rng(seed)
@@ -57,16 +70,21 @@ def measure(url: str, latency: float, in_flight: int, waves: int, prompt: str, s
             timeout_s=30.0)
         with VLMOracle(cfg, "to balance the brown pole on the black cart to be upright") as oracle:
             oracle.label(warm)  # untimed: starts the threads and opens the connections
-            start = time.perf_counter()
+            cpu, server_cpu, start = time.process_time(), server_cpu_s(proc), time.perf_counter()
             out = oracle.label(pairs)
             elapsed = time.perf_counter() - start
+            cpu, server_cpu = time.process_time() - cpu, server_cpu_s(proc) - server_cpu
             stats = oracle.stats()
     target = in_flight / (calls * latency)
     rate = n / elapsed
     return {"prompt": prompt, "latency_s": latency, "in_flight": in_flight, "labels": n,
             "elapsed_s": round(elapsed, 3), "labels_per_s": round(rate, 3),
             "target_per_s": round(target, 3), "ratio": round(rate / target, 4),
-            "ok": int(sum(r == "ok" for r in out.reasons)), "retries": int(stats.get("retries", 0))}
+            "ok": int(sum(r == "ok" for r in out.reasons)), "retries": int(stats.get("retries", 0)),
+            "http_calls": int(stats.get("http_calls", 0)),
+            "client_cpu_ms_per_label": round(cpu / n * 1e3, 2),
+            "client_cpu_cores": round(cpu / elapsed, 3),
+            "server_cpu_cores": round(server_cpu / elapsed, 3)}
 
 
 def device() -> str:
@@ -78,7 +96,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--latencies", default="0.5,2", help="mock latencies in seconds")
     parser.add_argument("--in-flight", default="1,8,32,64")
-    parser.add_argument("--waves", type=int, default=4, help="labels = in_flight x waves")
+    parser.add_argument("--seconds", type=float, default=5.0,
+                        help="timed seconds per configuration (labels = in_flight x waves, "
+                        "waves = max(4, seconds / per-label latency))")
     parser.add_argument("--two-stage-in-flight", default="32",
                         help="in-flight values also measured with the two-stage prompt ('' = none)")
     parser.add_argument("--out", default=str(Path(__file__).with_suffix(".json")))
@@ -90,7 +110,9 @@ def main() -> int:
             grid = [("single_stage", int(k)) for k in args.in_flight.split(",")]
             grid += [("two_stage", int(k)) for k in args.two_stage_in_flight.split(",") if k]
             for prompt, k in grid:
-                row = measure(url, latency, k, args.waves, prompt, seed=len(rows))
+                per_label = latency * (2 if prompt == "two_stage" else 1)
+                waves = max(4, math.ceil(args.seconds / per_label))
+                row = measure(proc, url, latency, k, waves, prompt, seed=len(rows))
                 rows.append(row)
                 print(f"  {prompt:12s} latency {latency:.1f} s, {k:2d} in flight: "
                       f"{row['labels_per_s']:7.2f} labels/s (target {row['target_per_s']:.2f}, "
@@ -98,15 +120,17 @@ def main() -> int:
         finally:
             proc.terminate()
             proc.wait(10)
-    result = {"benchmark": "oracle_throughput", "device": device(), "waves": args.waves,
+    result = {"benchmark": "oracle_throughput", "device": device(),
               "time": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     print(f"\nDevice: {result['device']}\n")
-    print("| prompt | latency (s) | in flight | labels | labels/s | target | ratio |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("| prompt | latency (s) | in flight | labels | labels/s | target | ratio | "
+          "client CPU (cores) | mock CPU (cores) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['prompt']} | {r['latency_s']} | {r['in_flight']} | {r['labels']} | "
-              f"{r['labels_per_s']:.2f} | {r['target_per_s']:.2f} | {r['ratio']:.1%} |")
+              f"{r['labels_per_s']:.2f} | {r['target_per_s']:.2f} | {r['ratio']:.1%} | "
+              f"{r['client_cpu_cores']:.2f} | {r['server_cpu_cores']:.2f} |")
     print(f"\nwrote {args.out}")
     return 0 if all(abs(r["ratio"] - 1) <= 0.10 for r in rows) else 1
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from rlvlmf_jax import _mjx  # noqa: F401  (quiet first import of mjx)
 from rlvlmf_jax.envs.base import FrameState, Task
 
 # name -> "module:Class", imported on first use so that `rlvlmf tasks` stays fast.

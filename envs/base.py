@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
 import mujoco
 from brax.envs.base import Env, State
-from rlvlmf_jax._mjx import mjx
+from mujoco import mjx
 
 from rlvlmf_jax.render import Renderer
 
@@ -89,7 +90,7 @@ class Task(Env):
         return float(self.mj_model.opt.timestep) * self.n_substeps
 
     def reset(self, rng: jax.Array) -> State:
-        data = mjx.forward(self.mjx_model, self._reset_data(rng))
+        data = self._forward_initial(self._reset_data(rng))
         zero = jnp.zeros(())
         info = {
             "steps": zero,
@@ -184,6 +185,15 @@ class Task(Env):
         qpos, qvel = self._reset_qpos_qvel(rng)
         return mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
 
+    def _forward_initial(self, data: mjx.Data) -> mjx.Data:
+        """Derived quantities of the initial data: the full ``mjx.forward`` by default.
+
+        A task whose observation, reward and ground truth read only positions may return
+        ``mjx.kinematics`` instead: reset then compiles in seconds rather than as long as
+        a step (the first ``step`` runs the full forward pass anyway).
+        """
+        return mjx.forward(self.mjx_model, data)
+
     def _reset_qpos_qvel(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
         raise NotImplementedError
 
@@ -226,6 +236,7 @@ def _render_frames(task: Task, renderer: Renderer, frames: FrameState) -> jax.Ar
     """Flattens any batch shape, renders every frame in one vmap, restores the shape."""
     batch_shape = frames.qpos.shape[:-1]
     n = len(batch_shape)
-    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[n:]), frames)
+    rows = math.prod(batch_shape)  # explicit: a leaf may be empty (no mocap bodies)
+    flat = jax.tree.map(lambda x: x.reshape((rows,) + x.shape[n:]), frames)
     rgb = jax.vmap(lambda f: renderer.render(task.frame_data(f)).rgb)(flat)
     return rgb.reshape(batch_shape + rgb.shape[1:])

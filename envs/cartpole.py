@@ -19,7 +19,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from rlvlmf_jax._mjx import mjx
+from mujoco import mjx
 
 from rlvlmf_jax.envs.base import Task
 

@@ -31,7 +31,6 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import State
 from mujoco import mjx
-
 from rlvlmf_jax.envs.base import Task
 
 HAND_LOW = np.array([-0.5, 0.40, 0.05])  # MetaWorld's hand_low = mocap_low for all three
@@ -109,6 +108,11 @@ class SawyerTask(Task):
         qpos, mocap_pos = self._reset_objects(rng, qpos, mocap_pos)
         return data.replace(qpos=qpos, mocap_pos=mocap_pos)
 
+    def _forward_initial(self, data: mjx.Data) -> mjx.Data:
+        """Kinematics only: everything reset reports is positions, and it compiles in a
+        fraction of a full forward pass (the first step runs one anyway)."""
+        return mjx.kinematics(self.mjx_model, data)
+
     def _apply_action(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
         target = data.mocap_pos[0] + action[:3] * ACTION_SCALE
         target = jnp.clip(target, HAND_LOW, HAND_HIGH)
@@ -178,6 +182,54 @@ def move(current: jax.Array, target: jax.Array, p: float, limit: float = 1.0) ->
     return jnp.clip((target - current) * p, -limit, limit)
 
 
+def hand_action(task: SawyerTask, data: mjx.Data, delta: jax.Array, p: float = 25.0) -> jax.Array:
+    """xyz action that moves the hand by ``delta``: steers the mocap towards hand + delta.
+
+    MetaWorld's policies steer by the hand alone; steering the mocap to where the hand
+    should be also winds the weld back once the hand is blocked (a drawer at its limit),
+    so no spring force is left pressing the claws into the handle.
+    """
+    return move(data.mocap_pos[0], task.hand_pos(data) + delta, p)
+
+
 def uniform(rng: jax.Array, low, high) -> jax.Array:
     low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
     return jax.random.uniform(rng, low.shape, minval=low, maxval=high)
+
+
+def grasp_and_carry(
+    task: SawyerTask,
+    data: mjx.Data,
+    obj: jax.Array,
+    destination: jax.Array,
+    held_opening: float,
+    carry_height: float,
+    release: jax.Array,
+) -> jax.Array:
+    """One step of a stateless pick-and-drag expert (MetaWorld's sweep-into style).
+
+    Hover above ``obj`` with the claws open, descend until the claw tips are a little
+    below its centre, close, then drag it in the plane towards ``destination``; once
+    ``release`` holds, open and rise. ``held_opening`` is the gripper opening (obs[3]) at
+    which the closed claws touch the object; ``carry_height`` the claw-tip height while
+    dragging. A grasp that closed on nothing opens again.
+    """
+    tcp, opening = task.tcp(data), task.gripper_opening(data)
+    grasp = obj - jnp.array([0.0, 0.0, 0.012])
+    xy_err = jnp.linalg.norm((tcp - grasp)[:2])
+    z_err = tcp[2] - grasp[2]
+    aligned, low = xy_err < 0.012, z_err < 0.006
+    held = (opening < held_opening + 0.03) & (opening > held_opening - 0.08)
+    held = held & (jnp.linalg.norm(tcp - grasp) < 0.03)
+    missed = opening < held_opening - 0.08
+    hover = grasp + jnp.array([0.0, 0.0, 0.07])
+    # drag at a fixed height: tracking the object's own height would let a held object
+    # and the hand climb together
+    carry = (destination - obj).at[2].set(carry_height - tcp[2])
+    approach = jnp.where(z_err > 0.05, hover - tcp, (hover - tcp).at[:2].set(0.0))
+    descend = jnp.where(low, jnp.zeros(3), grasp - tcp)
+    delta = jnp.where(held, carry, jnp.where(aligned, descend, approach))
+    delta = jnp.where(release, jnp.array([0.0, 0.0, 0.05]), delta)
+    close = ~release & ~missed & (held | (aligned & low))
+    grip = jnp.where(close, 1.0, -1.0)
+    return jnp.concatenate([hand_action(task, data, delta), grip[None]])

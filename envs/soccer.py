@@ -7,7 +7,7 @@ MetaWorld: the ball within 0.07 m of the goal position (the goal body's origin o
 table, 0.1 m behind the goal line). GT progress, as the paper: -||ball - goal||.
 
 The paper starts the gripper close to the object; here the hand starts 0.1 m behind the
-ball, low enough to push it. The goal is a mocap body so each environment of a batch can
+ball, its claw tips at the ball's centre height, ready to push it. The goal is a mocap body so each environment of a batch can
 place it anywhere without a batched model. The object quaternion in the observation is
 scipy's (x, y, z, w), as MetaWorld's soccer observation.
 """
@@ -20,7 +20,6 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import State
 from mujoco import mjx
-
 from rlvlmf_jax.envs import sawyer
 
 BALL_INIT = (0.0, 0.6, 0.026)
@@ -42,7 +41,7 @@ class Soccer(sawyer.SawyerTask):
     goal = "to move the soccer ball into the goal"
     camera = "soccer"
     success_rule = "the ball's centre within 0.07 m of the goal position (MetaWorld v2)"
-    hand_init = (0.0, 0.55, 0.12)
+    hand_init = (0.0, 0.5, 0.07)
 
     def __init__(self, randomize: bool = False, goal_observable: bool = True):
         super().__init__("soccer", randomize=randomize, goal_observable=goal_observable)
@@ -109,39 +108,15 @@ def _separated_pair(rng: jax.Array, tries: int = 16) -> tuple[jax.Array, jax.Arr
 def expert_policy(task: Soccer, state: State) -> jax.Array:
     """Scripted expert: grasp the ball, carry it in through the goal mouth, let go.
 
-    Stateless (reads only the physics state), so it runs under jit and vmap. Phases:
-    hover above the ball with the claws open, descend around it, close, carry it first
-    to a point 0.16 m in front of the goal (so it never meets a side net) and then to the
-    goal centre, and finally open and rise once it is there.
+    Stateless (reads only the physics state), so it runs under jit and vmap. The ball is
+    dragged first to a point 0.16 m in front of the goal, unless it is already in line
+    with the mouth, so that it never meets a side net, then to the goal centre.
     """
     d = state.pipeline_state
-    ball, goal, tcp = task.ball_pos(d), task._goal(d), task.tcp(d)
-    opening = task.gripper_opening(d)
-    grasp_tcp = ball - jnp.array([0.0, 0.0, 0.012])  # claw tips a little below the centre
-    xy_err = jnp.linalg.norm((tcp - grasp_tcp)[:2])
-    z_err = tcp[2] - grasp_tcp[2]
-    held = (opening < 0.8) & (jnp.linalg.norm(tcp - grasp_tcp) < 0.03)
-    done = jnp.linalg.norm((ball - goal)[:2]) < 0.025
-
+    ball, goal = task.ball_pos(d), task._goal(d)
     mouth = goal + jnp.array([0.0, -0.16, 0.0])
     in_line = (jnp.abs(ball[0] - goal[0]) < 0.02) | (ball[1] > goal[1] - 0.1)
-    carry_to = jnp.where(in_line, goal, mouth)
-    carry = (carry_to - ball).at[2].set(grasp_tcp[2] - tcp[2] + 0.0)
-    hover = grasp_tcp + jnp.array([0.0, 0.0, 0.07])
-
-    delta = jnp.where(
-        done,
-        jnp.array([0.0, 0.0, 0.05]),
-        jnp.where(
-            held,
-            carry,
-            jnp.where(
-                xy_err < 0.012,
-                jnp.where(z_err > 0.006, grasp_tcp - tcp, jnp.zeros(3)),
-                jnp.where(z_err > 0.05, hover - tcp, (hover - tcp).at[:2].set(0.0)),
-            ),
-        ),
-    )
-    closing = ~done & (held | ((xy_err < 0.012) & (z_err <= 0.006)))
-    grip = jnp.where(closing, 1.0, -1.0)
-    return jnp.concatenate([jnp.clip(delta * 25.0, -1.0, 1.0), grip[None]])
+    destination = jnp.where(in_line, goal, mouth)
+    release = jnp.linalg.norm((ball - goal)[:2]) < 0.02
+    held_opening = 2 * (BALL_RADIUS + 0.008) / 0.1
+    return sawyer.grasp_and_carry(task, d, ball, destination, held_opening, BALL_INIT[2] - 0.012, release)

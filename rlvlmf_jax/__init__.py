@@ -8,3 +8,7 @@ Parts (see DESIGN in the repository): ``rlvlmf_jax.envs`` (MJX tasks),
 """
 
 __version__ = "0.1.0"
+
+from rlvlmf_jax import _quiet
+
+_quiet.install()

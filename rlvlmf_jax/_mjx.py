@@ -1,14 +1,5 @@
-"""``mujoco.mjx``, imported without its start-up chatter.
+"""``from rlvlmf_jax._mjx import mjx``: mujoco.mjx (its import chatter is muted by ``_quiet``)."""
 
-mujoco-mjx prints "Failed to import warp" to stdout when the optional Warp backend is
-absent (always, on CPU machines). Our commands print results to stdout, so the first
-import of mjx goes through here with stdout captured.
-"""
-
-import contextlib
-import io
-
-with contextlib.redirect_stdout(io.StringIO()):
-    from mujoco import mjx  # noqa: F401
+from mujoco import mjx  # noqa: F401
 
 __all__ = ["mjx"]

@@ -17,6 +17,8 @@ import importlib
 import os
 import sys
 
+from rlvlmf_jax.errors import UsageError  # re-exported: commands raise rlvlmf_jax.cli.UsageError
+
 # Keep jax quiet about missing accelerators and mujoco about its optional Warp backend
 # before anything imports them.
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -26,10 +28,6 @@ COMMAND_MODULES = (
     "rlvlmf_jax.run.train_commands",  # train, eval
     "rlvlmf_jax.oracle.commands",  # label, mock-vlm
 )
-
-
-class UsageError(Exception):
-    """A mistake in what the user asked for; printed as one line, exit code 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:

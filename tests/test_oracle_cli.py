@@ -57,10 +57,11 @@ def test_label_command(server, pngs, capsys, monkeypatch, tmp_path, backend, suf
             "--cache", str(tmp_path / "c.sqlite")]
     code, out, _ = run(args, capsys)
     assert code == 0
-    assert out.startswith("label: 1 (Image 2 better), reason: ok")
+    # (other modules' imports may print to stdout first, e.g. mujoco's "Failed to import warp")
+    assert "\nlabel: 1 (Image 2 better), reason: ok\n" in "\n" + out
     assert "Image 2 achieves the goal better than Image 1." in out
     code, out, _ = run([*args, "--json"], capsys)
-    assert code == 0 and json.loads(out)["cached"] is True
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["cached"] is True
     assert server.counts["requests"] == 2
     code, out, _ = run(["label-set", "report", "--cache", str(tmp_path / "c.sqlite"),
                         "--out", str(tmp_path / "r.html")], capsys)
@@ -92,10 +93,10 @@ def test_help_never_shows_a_key(capsys, monkeypatch):
 
 
 def test_mock_vlm_command_serves(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "rlvlmf_jax.cli", "mock-vlm", "--port", "0",
+    proc = subprocess.Popen([sys.executable, "-m", "rlvlmf_jax.oracle.mock_server", "--port", "0",
                              "--answer", "first"], stdout=subprocess.PIPE, text=True)
     try:
-        url = proc.stdout.readline().split()[4]
+        url = next(ln for ln in proc.stdout if ln.startswith("mock VLM listening")).split()[4]
         import requests
 
         reply = requests.post(url + "/v1/chat/completions", timeout=5, json={

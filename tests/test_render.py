@@ -5,6 +5,8 @@ shading in numpy, and the renderer's own unbatched path.
 
 from __future__ import annotations
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -89,22 +91,31 @@ def _prims(materials: bool = True) -> mujoco.MjModel:
 
 
 def _data(m: mujoco.MjModel, qpos) -> tuple[mjx.Data, mujoco.MjData]:
-    """The same state as mjx data (kinematics + camlight) and C data (mj_forward)."""
-    mx = mjx.put_model(m)
-    d = mjx.make_data(mx).replace(qpos=jnp.asarray(qpos, jnp.float32))
-    d = mjx.camlight(mx, mjx.kinematics(mx, d))
+    """The same state as C data (after ``mj_forward``) and as mjx data copied from it.
+
+    Copying C's poses (``mjx.put_data``) keeps the tests fast; one test checks that
+    poses from ``mjx.kinematics`` + ``mjx.camlight`` give the same pictures.
+    """
     md = mujoco.MjData(m)
     md.qpos[:] = qpos
     mujoco.mj_forward(m, md)
-    return d, md
+    return mjx.put_data(m, md), md
 
 
-def _c_cast(m, md, r: Renderer, d: mjx.Data):
-    """MuJoCo C's geom id, distance and normal for the renderer's own camera rays."""
+def _mjx_data(m: mujoco.MjModel, qpos: jax.Array) -> mjx.Data:
+    """What a task does: kinematics and camlight on device (vmappable)."""
+    mx = mjx.put_model(m)
+    d = mjx.make_data(mx).replace(qpos=qpos)
+    return mjx.camlight(mx, mjx.kinematics(mx, d))
+
+
+def _c_cast(m, md, r: Renderer, d: mjx.Data, geomgroup=None):
+    """MuJoCo C's geom id, distance and normal for the renderer's own camera rays
+    (with the renderer's geom group mask unless ``geomgroup`` is given)."""
     origin, dirs = (np.asarray(x, np.float64) for x in r.rays(d))
     n = dirs.shape[0] * dirs.shape[1]
     gid, dist, nrm = np.zeros(n, np.int32), np.zeros(n), np.zeros(3 * n)
-    group = np.asarray(r.geomgroup, np.uint8)
+    group = np.asarray(r.geomgroup if geomgroup is None else geomgroup, np.uint8)
     mujoco.mj_multiRay(m, md, origin, dirs.reshape(-1), group, 1, -1, gid, dist, nrm, n, mujoco.mjMAXVAL)
     shape = dirs.shape[:2]
     return gid.reshape(shape), dist.reshape(shape), nrm.reshape(shape + (3,))
@@ -121,7 +132,7 @@ def test_matches_mujoco_c_ray_caster(scene):
         m, qpos, cam, size = _prims(scene == "primitives"), FREE_QPOS, "cam", (64, 48)
     d, md = _data(m, qpos)
     r = Renderer(m, width=size[0], height=size[1], camera=cam, shadows=False)
-    img = r.render(d)
+    img, normals = jax.jit(lambda x: (r.render(x), r.normals(x)))(d)  # one compile
     assert img.rgb.shape == (size[1], size[0], 3) and img.rgb.dtype == jnp.uint8
     seg, depth = np.asarray(img.segmentation), np.asarray(img.depth)
     c_gid, c_dist, c_nrm = _c_cast(m, md, r, d)
@@ -131,7 +142,8 @@ def test_matches_mujoco_c_ray_caster(scene):
     hit = agree & (seg >= 0)
     np.testing.assert_allclose(depth[hit], c_dist[hit], rtol=1e-4, atol=1e-4)
     assert np.all(np.isinf(depth[seg < 0]))
-    cos = (np.asarray(r.normals(d))[hit] * c_nrm[hit]).sum(-1)  # both face the camera
+    hit &= m.geom_type[np.maximum(seg, 0)] != mujoco.mjtGeom.mjGEOM_MESH  # no mesh normals
+    cos = (np.asarray(normals)[hit] * c_nrm[hit]).sum(-1)  # both face the camera
     print(f"{scene}: normals within 2.6 deg on {np.mean(cos > 0.999):.4f} of hit pixels")
     assert np.mean(cos > 0.999) >= 0.99, np.sort(cos)[:10]
     if scene != "cartpole":  # the scene really shows every primitive (and the mesh)
@@ -148,14 +160,13 @@ def test_hidden_group_not_drawn_and_casts_no_shadow():
     m = _prims()
     d, md = _data(m, FREE_QPOS)
     hid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "hidden")
-    shown = Renderer(m, width=48, height=40, camera="cam", shadows=True)
     hidden = Renderer(m, width=48, height=40, camera="cam", hidden_groups=(2,), shadows=True)
-    seg_shown = np.asarray(shown.render(d).segmentation)
     img = hidden.render(d)
     seg = np.asarray(img.segmentation)
-    was = seg_shown == hid
+    c_gid, _, _ = _c_cast(m, md, hidden, d)  # C, group 2 masked out too
+    c_all, _, _ = _c_cast(m, md, hidden, d, geomgroup=(1,) * 6)  # what shows with group 2
+    was = c_all == hid
     assert was.sum() > 20 and not np.any(seg == hid)
-    c_gid, _, _ = _c_cast(m, md, hidden, d)
     assert np.all(seg[was] == c_gid[was]) and np.all(seg[was] >= 0)
     # The same picture, shadows included, as a model where that geom does not exist.
     m_gone = _prims()
@@ -175,13 +186,15 @@ SPHERE = """
 """
 
 
-def test_lambert_shading_matches_numpy():
-    """Sphere pixels equal base * (ambient + diffuse * max(n.l, 0)) from the hit point."""
+def test_lambert_shading_and_background_match_numpy():
+    """Sphere pixels equal base * (ambient + diffuse * max(n.l, 0)) from the hit point;
+    background pixels have the background colour and infinite depth."""
     m = _model(SPHERE)
     d, _ = _data(m, [0, 0, 0, 1, 0, 0, 0])
     light = np.array([0.6, -0.5, 0.6])
+    bg = (0.1, 0.25, 0.9)
     r = Renderer(m, width=40, height=40, camera="cam", shadows=False, specular=0.0,
-                 light_dir=tuple(light), ambient=0.2, diffuse=0.8)
+                 light_dir=tuple(light), ambient=0.2, diffuse=0.8, background=bg)
     img = r.render(d)
     seg, depth, rgb = (np.asarray(x) for x in (img.segmentation, img.depth, img.rgb))
     on = seg == 0
@@ -194,6 +207,10 @@ def test_lambert_shading_matches_numpy():
     assert on.sum() > 200
     np.testing.assert_allclose(got, want, atol=1.01 / 255)
     assert np.corrcoef(got[:, 0], n_dot_l)[0, 1] > 0.9
+    off = seg < 0
+    assert off.sum() > 100
+    assert np.all(rgb[off] == np.round(np.asarray(bg) * 255).astype(np.uint8))
+    assert np.all(np.isinf(depth[off]))
 
 
 SHADOW = """
@@ -231,45 +248,34 @@ def test_shadows_darken_the_floor_under_a_box():
 
 
 def test_batch_equals_single_calls_without_retrace():
-    """render_batch == stacked single renders; a second batch reuses the compile."""
+    """render_batch == single renders == vmap(render); a second batch reuses the compile.
+
+    The batch's poses come from ``mjx.kinematics`` + ``mjx.camlight`` (the tasks'
+    path), the single frames' from MuJoCo C: the pictures must be the same.
+    """
     m = _prims()
     r = Renderer(m, width=32, height=24, camera="cam")
-    datas = []
-    for i in range(3):
-        q = FREE_QPOS + np.r_[0.1 * i, -0.05 * i, 0.0, 0.0, 0.2 * i, 0.0, 0.0]
-        q[3:] /= np.linalg.norm(q[3:])
-        datas.append(_data(m, q)[0])
-    batch = jax.tree.map(lambda *x: jnp.stack(x), *datas)
+    qs = np.stack([FREE_QPOS + np.r_[0.1 * i, -0.05 * i, 0, 0, 0.2 * i, 0, 0] for i in range(3)])
+    qs[:, 3:] /= np.linalg.norm(qs[:, 3:], axis=1, keepdims=True)
+    batch = jax.jit(jax.vmap(lambda q: _mjx_data(m, q)))(jnp.asarray(qs, jnp.float32))
 
-    @jax.jit
+    @functools.partial(jax.jit, static_argnums=0)  # the renderer as a static argument
     @chex.assert_max_traces(n=1)
-    def run(b):
-        return r.render_batch(b)
+    def run(rr, b):
+        return rr.render_batch(b), jax.vmap(rr.render)(b)
 
-    out = run(batch)
-    for i, d in enumerate(datas):
-        one = r.render(d)
-        for a, b in zip(jax.tree.map(lambda x: x[i], out), one):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    out, vmapped = run(r, batch)
+    assert out.rgb.shape == (3, 24, 32, 3)
+    for a, b in zip(out, vmapped):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for i, q in enumerate(qs):
+        one = r.render(_data(m, q)[0])
+        agree = np.asarray(one.segmentation) == np.asarray(out.segmentation[i])
+        assert agree.mean() > 0.99  # float32 kinematics vs float64 C poses
+        diff = np.abs(np.asarray(one.rgb, int) - np.asarray(out.rgb[i], int))
+        assert np.median(diff) == 0
     assert not np.array_equal(np.asarray(out.rgb[0]), np.asarray(out.rgb[2]))
-    vm = jax.vmap(r.render)(batch)
-    np.testing.assert_array_equal(np.asarray(vm.rgb), np.asarray(out.rgb))
-    run(jax.tree.map(lambda x: x[::-1], batch))  # no second trace
-    # The renderer works as a jit static argument.
-    f = jax.jit(lambda rr, dd: rr.render(dd).segmentation, static_argnums=0)
-    np.testing.assert_array_equal(np.asarray(f(r, datas[0])), np.asarray(out.segmentation[0]))
-
-
-def test_background_pixels_have_the_background_colour():
-    m = _model(SPHERE)
-    d, _ = _data(m, [0, 0, 0, 1, 0, 0, 0])
-    bg = (0.1, 0.25, 0.9)
-    img: Image = Renderer(m, width=32, height=32, camera=0, background=bg).render(d)
-    seg = np.asarray(img.segmentation)
-    assert (seg < 0).sum() > 100
-    want = np.round(np.asarray(bg) * 255).astype(np.uint8)
-    assert np.all(np.asarray(img.rgb)[seg < 0] == want)
-    assert np.all(np.isinf(np.asarray(img.depth)[seg < 0]))
+    run(r, jax.tree.map(lambda x: x[::-1], batch))  # new values, same shapes: no retrace
 
 
 def test_bad_arguments_are_refused():

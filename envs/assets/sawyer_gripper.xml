@@ -1,6 +1,10 @@
 <!-- The part of MetaWorld's Sawyer scene that its policies control: a mocap body welded to
      the hand, and two slide-joint claws driven by motors with the action's last entry
      (ctrl = [grip, -grip], as MetaWorld's do_simulation). The arm is not simulated.
+     Claw ranges are MetaWorld's (0..0.04 and -0.03..0); they close at MetaWorld's speed
+     (0.1 m/s at full effort) but with 10 N instead of 100 N behind 100 kg of armature:
+     MetaWorld's force would push the claws deep into a 40 g ball through MJX's soft
+     contacts, and 10 N already holds ten times what any object here weighs.
      Spliced at the top of each MetaWorld task scene by rlvlmf_jax.envs.sawyer, so the hand
      takes qpos[0:7] and the claws qpos[7:9].
      Every gripper geom is in group 2: hidden from the VLM's and reward model's images, as
@@ -32,15 +36,15 @@
       <inertial pos="0 0 0.05" mass="0.5" diaginertia="1e-3 1e-3 1e-3"/>
       <geom class="gripper" name="palm" type="box" pos="0 0 0.06" size="0.02 0.065 0.012"/>
       <geom class="gripper" name="wrist" type="cylinder" pos="0 0 0.1" size="0.03 0.03"/>
-      <body name="rightclaw" pos="0 -0.05 0">
-        <joint name="r_close" type="slide" axis="0 1 0" range="0 0.04" armature="100" damping="1000"/>
+      <body name="rightclaw" pos="0 -0.05 0" gravcomp="1">
+        <joint name="r_close" type="slide" axis="0 1 0" range="0 0.04" armature="1" damping="100"/>
         <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
         <geom class="gripper" name="rightpad" type="capsule" fromto="0 0 -0.037 0 0 0.05"
               size="0.008" material="claw" friction="2 0.1 0.002"/>
         <site name="rightEndEffector" pos="0 0 -0.045" size="0.005"/>
       </body>
-      <body name="leftclaw" pos="0 0.05 0">
-        <joint name="l_close" type="slide" axis="0 1 0" range="-0.03 0" armature="100" damping="1000"/>
+      <body name="leftclaw" pos="0 0.05 0" gravcomp="1">
+        <joint name="l_close" type="slide" axis="0 1 0" range="-0.03 0" armature="1" damping="100"/>
         <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
         <geom class="gripper" name="leftpad" type="capsule" fromto="0 0 -0.037 0 0 0.05"
               size="0.008" material="claw" friction="2 0.1 0.002"/>
@@ -52,7 +56,7 @@
     <weld name="mocap_weld" body1="mocap" body2="hand" solref="0.02 1"/>
   </equality>
   <actuator>
-    <motor name="r_close" joint="r_close" gear="100" ctrlrange="-1 1"/>
-    <motor name="l_close" joint="l_close" gear="100" ctrlrange="-1 1"/>
+    <motor name="r_close" joint="r_close" gear="10" ctrlrange="-1 1"/>
+    <motor name="l_close" joint="l_close" gear="10" ctrlrange="-1 1"/>
   </actuator>
 </mujocoinclude>

@@ -37,8 +37,8 @@
   </worldbody>
   <contact>
     <pair geom1="ball" geom2="table" condim="3"/>
-    <pair geom1="ball" geom2="rightpad" condim="3"/>
-    <pair geom1="ball" geom2="leftpad" condim="3"/>
+    <pair geom1="ball" geom2="rightpad" condim="3" solref="0.0125 1" solimp="0.95 0.99 0.001"/>
+    <pair geom1="ball" geom2="leftpad" condim="3" solref="0.0125 1" solimp="0.95 0.99 0.001"/>
     <pair geom1="ball" geom2="goal_back" condim="1"/>
     <pair geom1="ball" geom2="goal_left" condim="1"/>
     <pair geom1="ball" geom2="goal_right" condim="1"/>

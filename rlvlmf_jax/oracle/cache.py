@@ -1,7 +1,10 @@
 """The label cache: every paid answer is committed to SQLite before anyone uses it.
 
-Three tables in one file (WAL mode, ``synchronous=FULL``, so a SIGKILL or power loss
-after ``put`` returns cannot lose the row):
+Three tables in one file, in WAL mode. Once ``put`` returns, the row survives the
+process being killed (SIGKILL, OOM, Ctrl-C). With ``sync="normal"`` (the default) the
+last commits before an OS crash or power cut can be lost, never corrupted; with
+``sync="full"`` every commit is fsynced and survives those too, at ~5 ms a commit on an
+ordinary disk (group commit shares one fsync among concurrent writers):
 
 * ``labels`` -- one row per queried pair (or scored image), keyed by ``pair_key``: a
   hash of both images' pixel bytes, the prompt template, the goal and the model(s).
@@ -60,9 +63,9 @@ def pair_key(*, kind: str, template: str, goal: str, model: str, label_model: st
     return hashlib.sha256(json.dumps(fields).encode()).hexdigest()
 
 
-def call_key(model: str, body: dict) -> str:
-    """Cache key of one HTTP call: its model and exact JSON body (which holds no secret)."""
-    return hashlib.sha256((model + "\x1f" + json.dumps(body, sort_keys=True)).encode()).hexdigest()
+def call_key(model: str, body: bytes) -> str:
+    """Cache key of one HTTP call: its model and the exact JSON bytes sent (no secret in them)."""
+    return hashlib.sha256(model.encode() + b"\x1f" + body).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -113,7 +116,10 @@ class LabelCache:
     a second connection, so they never wait behind an fsync.
     """
 
-    def __init__(self, path: str | Path, store_images: bool = True):
+    def __init__(self, path: str | Path, store_images: bool = True, sync: str = "normal"):
+        if sync.upper() not in ("NORMAL", "FULL"):
+            raise ValueError(f"sync must be 'normal' or 'full', got {sync!r}")
+        self.sync = sync.upper()
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.store_images = store_images
@@ -127,7 +133,7 @@ class LabelCache:
         db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None,
                              timeout=30.0)
         db.execute("PRAGMA journal_mode=WAL")
-        db.execute("PRAGMA synchronous=FULL")
+        db.execute(f"PRAGMA synchronous={self.sync}")
         return db
 
     def _read(self, sql: str, args=()) -> list:
@@ -164,9 +170,11 @@ class LabelCache:
         rows = self._read(f"SELECT {', '.join(_COLUMNS)} FROM labels WHERE key = ?", (key,))
         return self._record(rows[0]) if rows else None
 
-    def put(self, record: LabelRecord, images: dict[str, Image] | None = None) -> None:
-        """Commits the record (and its images) in one transaction; durable on return."""
-        values = dataclasses.asdict(record)
+    def put(self, record: LabelRecord, images: dict[str, Image] | None = None,
+            call_rows: list[tuple[str, tuple]] = ()) -> None:
+        """Commits the record, its images and ``call_rows`` (from ``call_row``) in one
+        transaction; durable on return."""
+        values = {c: getattr(record, c) for c in _COLUMNS}  # asdict would deep-copy
         values["responses"] = json.dumps(record.responses)
         values["created"] = record.created or time.time()
         statements = []
@@ -176,7 +184,7 @@ class LabelCache:
         marks = ", ".join("?" * len(_COLUMNS))
         statements.append((f"INSERT OR REPLACE INTO labels ({', '.join(_COLUMNS)}) VALUES ({marks})",
                            tuple(values[c] for c in _COLUMNS)))
-        self._write(statements)
+        self._write([*call_rows, *statements])
 
     def records(self, kind: str | None = None, goal: str | None = None,
                 model: str | None = None) -> Iterator[LabelRecord]:
@@ -208,11 +216,21 @@ class LabelCache:
             return None
         return dict(zip(("text", "finish", "tokens_in", "tokens_out", "latency_s"), rows[0]))
 
-    def put_call(self, key: str, model: str, text: str | None, finish: str | None,
-                 tokens_in: int, tokens_out: int, latency_s: float, raw: object) -> None:
-        self._write([("INSERT OR REPLACE INTO calls VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                       (key, model, text, finish, tokens_in, tokens_out, latency_s,
-                        json.dumps(raw), time.time()))])
+    @staticmethod
+    def call_row(key: str, model: str, text: str | None, finish: str | None, tokens_in: int,
+                 tokens_out: int, latency_s: float, raw: object) -> tuple[str, tuple]:
+        """The statement storing one HTTP call's reply (for ``put_call`` or ``put``)."""
+        return ("INSERT OR REPLACE INTO calls VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (key, model, text, finish, tokens_in, tokens_out, latency_s, json.dumps(raw),
+                 time.time()))
+
+    def put_call(self, *args) -> None:
+        """Commits one call's reply now (arguments as for ``call_row``)."""
+        self._write([self.call_row(*args)])
+
+    def put_rows(self, rows: list[tuple[str, tuple]]) -> None:
+        """Commits statements made by ``call_row``."""
+        self._write(list(rows))
 
     # ------------------------------------------------------------------ images
     def get_image(self, sha: str) -> Image | None:

@@ -191,6 +191,18 @@ def register(subparsers) -> None:
     add_oracle_arguments(p)
     p.set_defaults(func=cmd_label)
 
+    _add_mock_parser(subparsers)
+
+    s = subparsers.add_parser("label-set", help="export, import or report cached VLM labels")
+    s.add_argument("action", choices=("export", "import", "report"))
+    s.add_argument("--cache", metavar="FILE", help="SQLite label cache")
+    s.add_argument("--dataset", metavar="DIR", help="label-set folder (PNGs + labels.jsonl)")
+    s.add_argument("--out", default="labels.html", metavar="FILE", help="report path")
+    s.add_argument("--limit", type=int, metavar="N", help="report the newest N records only")
+    s.set_defaults(func=cmd_label_set)
+
+
+def _add_mock_parser(subparsers) -> None:
     m = subparsers.add_parser("mock-vlm", help="serve a local mock VLM (OpenAI + Gemini protocols)")
     m.add_argument("--host", default="127.0.0.1")
     m.add_argument("--port", type=int, default=8765, help="0 picks a free port")
@@ -211,10 +223,17 @@ def register(subparsers) -> None:
     m.add_argument("--seed", type=int, default=0)
     m.set_defaults(func=cmd_mock_vlm)
 
-    s = subparsers.add_parser("label-set", help="export, import or report cached VLM labels")
-    s.add_argument("action", choices=("export", "import", "report"))
-    s.add_argument("--cache", metavar="FILE", help="SQLite label cache")
-    s.add_argument("--dataset", metavar="DIR", help="label-set folder (PNGs + labels.jsonl)")
-    s.add_argument("--out", default="labels.html", metavar="FILE", help="report path")
-    s.add_argument("--limit", type=int, metavar="N", help="report the newest N records only")
-    s.set_defaults(func=cmd_label_set)
+
+def mock_main(argv: list[str] | None = None) -> int:
+    """``python -m rlvlmf_jax.oracle.mock_server ...``: the mock alone, without loading
+    every other command of the CLI (some import JAX, which takes seconds)."""
+    parser = argparse.ArgumentParser(prog="python -m rlvlmf_jax.oracle.mock_server")
+    _add_mock_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["mock-vlm", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return cmd_mock_vlm(args)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as err:  # UsageError and OSError: one line, like the CLI
+        print(f"mock-vlm: error: {err}", file=sys.stderr)
+        return 2

@@ -128,6 +128,9 @@ class OracleConfig:
     """SQLite label cache; None keeps no cache (every run pays again)."""
     store_images: bool = True
     """Keep the encoded images in the cache, for reports and dataset export."""
+    cache_sync: str = "normal"
+    """"normal": a committed label survives the process dying (SIGKILL, OOM); "full":
+    also an OS crash or power cut, at the cost of an fsync per commit."""
     log_path: str | None = None
     """JSONL file getting one line per labelling session (counts, tokens, cost)."""
     prices: tuple[ModelPrice, ...] = ()

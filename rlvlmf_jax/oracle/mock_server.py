@@ -9,9 +9,14 @@ implies, a one-image request gets a score. The verdict comes from a scripted rul
 * ``first`` / ``second`` / ``none`` -- always 0 / 1 / -1;
 * ``brighter`` / ``darker`` -- the image with the higher / lower mean pixel wins
   (deterministic in the pixels, so a reward model can learn it end to end);
-* ``random`` -- a coin seeded by the pixels (the same pair always gets the same answer).
+* ``random`` -- a coin seeded by the image bytes (the same pair always gets the same
+  answer); it never decodes an image, so it is the cheapest rule for benchmarks.
 
-Faults are injected either from a script (``inject("429", "hang", ...)``: consumed by
+Latency counts from a request's arrival, so the mock's own work (decoding images for
+the pixel rules) happens inside it rather than on top of it.
+
+Run it alone with ``python -m rlvlmf_jax.oracle.mock_server --port 8765`` (the same
+flags as ``rlvlmf mock-vlm``). Faults are injected either from a script (``inject("429", "hang", ...)``: consumed by
 the next requests in arrival order) or at random (``error_rate`` over ``error_kinds``):
 ``429`` (with Retry-After), ``500``, ``503``, ``400``, ``401``, ``403``, ``404``,
 ``hang`` (read the request, never answer), ``reset`` (TCP RST), ``badjson``, ``empty``
@@ -20,8 +25,10 @@ the next requests in arrival order) or at random (``error_rate`` over ``error_ki
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import collections
+import functools
 import hashlib
 import io
 import json
@@ -32,7 +39,8 @@ import struct
 import threading
 import time
 from dataclasses import dataclass
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http import HTTPStatus
+from typing import NamedTuple
 
 import numpy as np
 
@@ -70,38 +78,51 @@ class MockConfig:
     """Seed for random faults and latency jitter."""
 
 
-def _decode_mean(data: str) -> tuple[float, bytes]:
-    from PIL import Image as PILImage
+class MockImage:
+    """An image from a request, decoded only if a rule needs its pixels (cheap mock)."""
 
-    raw = base64.b64decode(data)
-    arr = np.asarray(PILImage.open(io.BytesIO(raw)).convert("RGB"))
-    return float(arr.mean()), raw
+    def __init__(self, b64: str):
+        self.b64 = b64
+
+    @functools.cached_property
+    def raw(self) -> bytes:
+        return base64.b64decode(self.b64)
+
+    @functools.cached_property
+    def mean(self) -> float:
+        from PIL import Image as PILImage
+
+        return float(np.asarray(PILImage.open(io.BytesIO(self.raw)).convert("RGB")).mean())
 
 
-def verdict(rule: str, images: list[tuple[float, bytes]]) -> int:
-    """The scripted preference for two decoded images (mean, bytes)."""
-    (m1, b1), (m2, b2) = images
+def verdict(rule: str, image_1: MockImage, image_2: MockImage) -> int:
+    """The scripted preference between two images."""
     if rule in ("first", "second", "none"):
         return {"first": 0, "second": 1, "none": -1}[rule]
     if rule == "random":
-        return int(hashlib.sha256(b1 + b2).digest()[0] % 2)
-    if abs(m1 - m2) < 1e-6:
+        return int(hashlib.sha256(image_1.raw + image_2.raw).digest()[0] % 2)
+    if abs(image_1.mean - image_2.mean) < 1e-6:
         return -1
-    return int((m2 > m1) == (rule == "brighter"))
+    return int((image_2.mean > image_1.mean) == (rule == "brighter"))
 
 
-def answer_for(rule: str, texts: str, images: list[tuple[float, bytes]]) -> str:
+def answer_for(rule: str, texts: str, images: list[MockImage]) -> str:
     """What the mock model says to a prompt with these texts and images."""
+    pixels = rule in ("brighter", "darker")
     if len(images) >= 2:
-        pref = verdict(rule, images[:2])
-        analysis = (f"1. Image 1 shows the scene, mean brightness {images[0][0]:.1f}.\n"
-                    f"2. Image 2 shows the scene, mean brightness {images[1][0]:.1f}.\n"
+        pref = verdict(rule, images[0], images[1])
+        # a short id per image keeps each analysis unique, as a real model's would be
+        shown = [f" (#{hashlib.sha1(im.b64.encode()).hexdigest()[:8]}"
+                 + (f", mean brightness {im.mean:.1f})" if pixels else ")") for im in images[:2]]
+        analysis = (f"1. Image 1 shows the scene{shown[0]}.\n"
+                    f"2. Image 2 shows the scene{shown[1]}.\n"
                     f"3. {VERDICT[pref]}")
         if "Reply a single line" in texts:  # single-stage prompt: label at the end
             return analysis + f"\n\n{pref}"
         return analysis
     if len(images) == 1:
-        score = images[0][0] / 255.0 if rule in ("brighter", "random") else 1 - images[0][0] / 255.0
+        brightness = images[0].mean / 255.0
+        score = brightness if rule != "darker" else 1 - brightness
         return f"1. The image shows the scene.\n2. I would give it a score of {score:.2f}."
     if "score the text has given" in texts:
         m = re.search(r"score of (\d+(?:\.\d+)?)", texts)
@@ -112,105 +133,82 @@ def answer_for(rule: str, texts: str, images: list[tuple[float, bytes]]) -> str:
     return "-1"
 
 
-class _Handler(BaseHTTPRequestHandler):
-    protocol_version = "HTTP/1.1"
-    server: _Server
+class Action(NamedTuple):
+    """What the server does with one request: wait, then reply / hang / reset."""
 
-    def setup(self) -> None:
-        super().setup()
-        # Headers and body go out in two writes; without NODELAY, Nagle's algorithm holds
-        # the body until the client's delayed ACK (~40 ms), which real servers never do.
-        self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-
-    def log_message(self, *args) -> None:  # quiet: the server prints its own summary
-        pass
-
-    def _send(self, status: int, payload, headers: dict | None = None) -> None:
-        data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
-        self.send_response(status)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(data)))
-        for k, v in (headers or {}).items():
-            self.send_header(k, v)
-        self.end_headers()
-        self.wfile.write(data)
-
-    def do_GET(self) -> None:
-        self._send(200 if self.path.rstrip("/").endswith("health") else 404, {"ok": True})
-
-    def do_POST(self) -> None:
-        owner: MockVLMServer = self.server.owner
-        owner.gauge(+1)
-        try:
-            self._post(owner)
-        finally:
-            owner.gauge(-1)
-
-    def _post(self, owner: MockVLMServer) -> None:
-        body = self.rfile.read(int(self.headers.get("Content-Length") or 0))
-        owner.count("requests")
-        gemini = ":generateContent" in self.path
-        if not gemini and not self.path.rstrip("/").endswith("/chat/completions"):
-            return self._send(404, {"error": {"message": f"no route {self.path}"}})
-        try:
-            request = json.loads(body)
-        except ValueError:
-            return self._send(400, {"error": {"message": "request body is not JSON"}})
-        owner.record(self.path, dict(self.headers), request, gemini)
-        if not owner.authorised(self.headers, self.path, gemini):
-            if gemini:  # what Google really sends for a bad key
-                return self._send(400, {"error": {"code": 400, "status": "INVALID_ARGUMENT",
-                                    "message": "API key not valid. Please pass a valid API key.",
-                                    "details": [{"reason": "API_KEY_INVALID"}]}})
-            return self._send(401, {"error": {"message": "Incorrect API key provided.",
-                                              "type": "invalid_request_error"}})
-        fault = owner.next_fault()
-        if fault == "hang":
-            time.sleep(owner.config.hang_s)
-            self.close_connection = True
-            return None
-        if fault == "reset":
-            self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-            self.connection.close()
-            self.close_connection = True
-            return None
-        time.sleep(owner.latency())
-        if fault in ("429", "500", "503", "400", "401", "403", "404"):
-            headers = {"Retry-After": owner.retry_after()} if fault == "429" else None
-            return self._send(int(fault), {"error": {"message": f"injected {fault}"}}, headers)
-        if fault == "badjson":
-            return self._send(200, b'{"choices": [{"message": ')
-        model = self.path.split("models/")[-1].split(":")[0] if gemini else request.get("model")
-        texts, images = _read_parts(request, gemini)
-        text = answer_for(owner.config.answer, texts, images)
-        finish = "stop"
-        if fault == "truncated":
-            text, finish = text[:12], "length"
-        elif fault == "refusal":
-            text = "I'm sorry, but I can't help with that request."
-        elif fault == "garbage":
-            text = "Both images are interesting in their own way."
-        tokens_in = 258 * len(images) + len(texts) // 4
-        tokens_out = len(text) // 4 + 1
-        if gemini:
-            reply = {"candidates": [] if fault == "empty" else [{
-                "content": {"role": "model", "parts": [{"text": text}]},
-                "finishReason": "MAX_TOKENS" if finish == "length" else "STOP"}],
-                "usageMetadata": {"promptTokenCount": tokens_in, "candidatesTokenCount": tokens_out,
-                                  "totalTokenCount": tokens_in + tokens_out},
-                "modelVersion": model}
-        else:
-            reply = {"id": "chatcmpl-mock", "object": "chat.completion", "model": model,
-                     "choices": [] if fault == "empty" else [{
-                         "index": 0, "message": {"role": "assistant", "content": text},
-                         "finish_reason": finish}],
-                     "usage": {"prompt_tokens": tokens_in, "completion_tokens": tokens_out,
-                               "total_tokens": tokens_in + tokens_out}}
-        owner.count("answered")
-        return self._send(200, reply)
+    kind: str  # "reply", "hang" or "reset"
+    delay: float = 0.0  # seconds before acting
+    status: int = 200
+    body: bytes = b""
+    headers: tuple[tuple[str, str], ...] = ()
 
 
-def _read_parts(request: dict, gemini: bool) -> tuple[str, list[tuple[float, bytes]]]:
+def _reply(status: int, payload, delay: float = 0.0, headers=()) -> Action:
+    data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
+    return Action("reply", delay, status, data, tuple(headers))
+
+
+def handle(owner: MockVLMServer, method: str, path: str, headers: dict[str, str],
+           body: bytes) -> Action:
+    """The server's logic for one request, free of I/O (headers have lower-case names)."""
+    if method != "POST":
+        return _reply(200 if path.rstrip("/").endswith("health") else 404, {"ok": True})
+    owner.count("requests")
+    gemini = ":generateContent" in path
+    if not gemini and not path.rstrip("/").endswith("/chat/completions"):
+        return _reply(404, {"error": {"message": f"no route {path}"}})
+    try:
+        request = json.loads(body)
+    except ValueError:
+        return _reply(400, {"error": {"message": "request body is not JSON"}})
+    owner.record(path, headers, request, gemini)
+    if not owner.authorised(headers, path, gemini):
+        if gemini:  # what Google really sends for a bad key
+            return _reply(400, {"error": {"code": 400, "status": "INVALID_ARGUMENT",
+                                          "message": "API key not valid. Please pass a valid API key.",
+                                          "details": [{"reason": "API_KEY_INVALID"}]}})
+        return _reply(401, {"error": {"message": "Incorrect API key provided.",
+                                      "type": "invalid_request_error"}})
+    fault = owner.next_fault()
+    if fault in ("hang", "reset"):
+        return Action(fault, owner.config.hang_s if fault == "hang" else 0.0)
+    delay = owner.latency()
+    if fault in ("429", "500", "503", "400", "401", "403", "404"):
+        extra = [("Retry-After", owner.retry_after())] if fault == "429" else []
+        return _reply(int(fault), {"error": {"message": f"injected {fault}"}}, delay, extra)
+    if fault == "badjson":
+        return _reply(200, b'{"choices": [{"message": ', delay)
+    model = path.split("models/")[-1].split(":")[0] if gemini else request.get("model")
+    texts, images = _read_parts(request, gemini)
+    text = answer_for(owner.config.answer, texts, images)
+    finish = "stop"
+    if fault == "truncated":
+        text, finish = text[:12], "length"
+    elif fault == "refusal":
+        text = "I'm sorry, but I can't help with that request."
+    elif fault == "garbage":
+        text = "Both images are interesting in their own way."
+    tokens_in = 258 * len(images) + len(texts) // 4
+    tokens_out = len(text) // 4 + 1
+    if gemini:
+        reply = {"candidates": [] if fault == "empty" else [{
+            "content": {"role": "model", "parts": [{"text": text}]},
+            "finishReason": "MAX_TOKENS" if finish == "length" else "STOP"}],
+            "usageMetadata": {"promptTokenCount": tokens_in, "candidatesTokenCount": tokens_out,
+                              "totalTokenCount": tokens_in + tokens_out},
+            "modelVersion": model}
+    else:
+        reply = {"id": "chatcmpl-mock", "object": "chat.completion", "model": model,
+                 "choices": [] if fault == "empty" else [{
+                     "index": 0, "message": {"role": "assistant", "content": text},
+                     "finish_reason": finish}],
+                 "usage": {"prompt_tokens": tokens_in, "completion_tokens": tokens_out,
+                           "total_tokens": tokens_in + tokens_out}}
+    owner.count("answered")
+    return _reply(200, reply, delay)
+
+
+def _read_parts(request: dict, gemini: bool) -> tuple[str, list[MockImage]]:
     """All prompt text, and the decoded images in order, from either protocol's body."""
     texts, images = [], []
     if gemini:
@@ -220,7 +218,7 @@ def _read_parts(request: dict, gemini: bool) -> tuple[str, list[tuple[float, byt
                     texts.append(part["text"])
                 blob = part.get("inline_data") or part.get("inlineData")
                 if blob:
-                    images.append(_decode_mean(blob["data"]))
+                    images.append(MockImage(blob["data"]))
     else:
         for msg in request.get("messages", []):
             content = msg.get("content")
@@ -230,24 +228,21 @@ def _read_parts(request: dict, gemini: bool) -> tuple[str, list[tuple[float, byt
                 elif part.get("type") == "text":
                     texts.append(part["text"])
                 elif part.get("type") == "image_url":
-                    images.append(_decode_mean(part["image_url"]["url"].split(",", 1)[1]))
+                    images.append(MockImage(part["image_url"]["url"].split(",", 1)[1]))
     return "".join(texts), images
 
 
-class _Server(ThreadingHTTPServer):
-    daemon_threads = True
-    request_queue_size = 512
-    allow_reuse_address = True
-    owner: MockVLMServer
-
-
 class MockVLMServer:
-    """The server; ``start()`` serves from a daemon thread, ``serve_forever()`` blocks."""
+    """The server. ``start()`` serves from a daemon thread; ``serve_forever()`` blocks.
+
+    It runs on asyncio, one event loop for all connections, so 64 or 500 requests
+    sleeping out their latency cost no threads and the mock is never the bottleneck of
+    a throughput measurement. Recorded request headers have lower-case names.
+    """
 
     def __init__(self, config: MockConfig = MockConfig(), host: str = "127.0.0.1", port: int = 0):
         self.config = config
-        self._httpd = _Server((host, port), _Handler)
-        self._httpd.owner = self
+        self._sock = socket.create_server((host, port), backlog=1024, reuse_port=False)
         self._lock = threading.Lock()
         self._rng = random.Random(config.seed)
         self._faults: collections.deque[str] = collections.deque()
@@ -255,10 +250,13 @@ class MockVLMServer:
         self.counts: collections.Counter[str] = collections.Counter()
         self.in_flight = self.max_in_flight = 0
         self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stopping: asyncio.Event | None = None
+        self._ready = threading.Event()
 
     @property
     def url(self) -> str:
-        host, port = self._httpd.server_address[:2]
+        host, port = self._sock.getsockname()[:2]
         return f"http://{host}:{port}"
 
     @property
@@ -297,13 +295,13 @@ class MockVLMServer:
         ra = self.config.retry_after_s
         return str(int(ra)) if float(ra).is_integer() else str(ra)
 
-    def authorised(self, headers, path: str, gemini: bool) -> bool:
+    def authorised(self, headers: dict[str, str], path: str, gemini: bool) -> bool:
         key = self.config.api_key
         if key is None:
             return True
         if gemini:
             return headers.get("x-goog-api-key") == key or f"key={key}" in path
-        return headers.get("Authorization") == f"Bearer {key}"
+        return headers.get("authorization") == f"Bearer {key}"
 
     def record(self, path: str, headers: dict, body: dict, gemini: bool) -> None:
         with self._lock:
@@ -321,21 +319,93 @@ class MockVLMServer:
         with self._lock:
             self.counts[name] += 1
 
+    # ------------------------------------------------------------------ asyncio I/O
+    async def _connection(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        sock = writer.get_extra_info("socket")
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        try:
+            while True:
+                head = await reader.readuntil(b"\r\n\r\n")
+                lines = head.decode("latin-1").split("\r\n")
+                method, path, _ = lines[0].split(" ", 2)
+                headers = {k.strip().lower(): v.strip() for k, _, v in
+                           (ln.partition(":") for ln in lines[1:] if ln)}
+                body = await reader.readexactly(int(headers.get("content-length") or 0))
+                arrived = time.monotonic()
+                self.gauge(+1)
+                try:
+                    action = handle(self, method, path, headers, body)
+                    # latency counts from arrival: the mock's own work is inside it
+                    await asyncio.sleep(max(0.0, arrived + action.delay - time.monotonic()))
+                finally:
+                    self.gauge(-1)
+                if action.kind == "reset":
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                    writer.transport.abort()
+                    return
+                if action.kind == "hang":
+                    return  # never answered; the connection is dropped below
+                status = f"{action.status} {HTTPStatus(action.status).phrase}"
+                extra = "".join(f"{k}: {v}\r\n" for k, v in action.headers)
+                writer.write(f"HTTP/1.1 {status}\r\nContent-Type: application/json\r\n"
+                             f"Content-Length: {len(action.body)}\r\n{extra}\r\n".encode()
+                             + action.body)
+                await writer.drain()
+                if headers.get("connection", "").lower() == "close":
+                    return
+        except (asyncio.IncompleteReadError, ConnectionError, ValueError):
+            return
+        finally:
+            writer.close()
+
+    async def _main(self) -> None:
+        self._loop, self._stopping = asyncio.get_running_loop(), asyncio.Event()
+        tasks: set[asyncio.Task] = set()
+
+        async def tracked(reader, writer):
+            tasks.add(asyncio.current_task())
+            try:
+                await self._connection(reader, writer)
+            finally:
+                tasks.discard(asyncio.current_task())
+
+        server = await asyncio.start_server(tracked, sock=self._sock)
+        self._ready.set()
+        try:
+            await self._stopping.wait()
+        finally:
+            server.close()
+            for task in list(tasks):
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
     def start(self) -> MockVLMServer:
-        self._thread = threading.Thread(target=self._httpd.serve_forever, args=(0.05,),
+        self._thread = threading.Thread(target=asyncio.run, args=(self._main(),),
                                         name="mock-vlm", daemon=True)
         self._thread.start()
+        self._ready.wait(10)
         return self
 
     def serve_forever(self) -> None:
-        self._httpd.serve_forever()
+        asyncio.run(self._main())
 
     def stop(self) -> None:
-        self._httpd.shutdown()
-        self._httpd.server_close()
+        if self._loop is not None and self._stopping is not None and self._loop.is_running():
+            self._loop.call_soon_threadsafe(self._stopping.set)
+        if self._thread is not None:
+            self._thread.join(10)
+        self._sock.close()
 
     def __enter__(self) -> MockVLMServer:
         return self.start()
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+if __name__ == "__main__":
+    import sys
+
+    from rlvlmf_jax.oracle.commands import mock_main
+
+    sys.exit(mock_main())

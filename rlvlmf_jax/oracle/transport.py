@@ -21,6 +21,7 @@ from __future__ import annotations
 import email.utils
 import json
 import logging
+import os
 import random
 import threading
 import time
@@ -182,12 +183,16 @@ class Transport:
         policy: RetryPolicy,
         limiter: RateLimiter,
         timeout: tuple[float, float],
-        pool_size: int = 8,
         seed: int | None = None,
+        base_url: str | None = None,
     ):
         self.name, self.secret, self.policy, self.limiter = name, secret, policy, limiter
+        # requests re-reads the whole environment (proxies, netrc, CA bundle) on every
+        # call when trust_env is on: ~1 ms of GIL per request. Read it once here instead;
+        # netrc is left out on purpose (it could inject credentials we did not choose).
+        self._proxies = requests.utils.get_environ_proxies(base_url or "") if base_url else {}
+        self._verify = os.environ.get("REQUESTS_CA_BUNDLE") or os.environ.get("CURL_CA_BUNDLE") or True
         self.timeout = timeout
-        self.pool_size = pool_size
         self.counters = Counters()
         self._local = threading.local()
         self._rng = random.Random(seed)
@@ -199,6 +204,9 @@ class Transport:
         sess = getattr(self._local, "session", None)
         if sess is None:
             sess = requests.Session()
+            sess.trust_env = False
+            sess.proxies.update(self._proxies)
+            sess.verify = self._verify
             adapter = requests.adapters.HTTPAdapter(pool_connections=1, pool_maxsize=2)
             sess.mount("http://", adapter)
             sess.mount("https://", adapter)
@@ -216,10 +224,12 @@ class Transport:
         time.sleep(delay)
 
     def post(
-        self, url: str, headers: dict[str, str], body: dict[str, Any], parse: Callable[[Any], T]
+        self, url: str, headers: dict[str, str], body: dict[str, Any] | bytes,
+        parse: Callable[[Any], T],
     ) -> tuple[T, float]:
-        """Sends ``body`` until ``parse`` accepts a reply; returns (parsed, seconds)."""
-        data = json.dumps(body).encode()
+        """Sends ``body`` (a dict, or JSON bytes) until ``parse`` accepts a reply;
+        returns (parsed, seconds)."""
+        data = body if isinstance(body, bytes) else json.dumps(body).encode()
         for attempt in range(self.policy.max_retries + 1):
             last = attempt == self.policy.max_retries
             self.limiter.acquire()

@@ -17,6 +17,7 @@ A 401/403/404 on any call stops the oracle: the batch's future raises
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures as cf
 import dataclasses
 import json
@@ -76,12 +77,12 @@ class VLMOracle:
                                config.jitter, config.max_retry_after_s),
             limiter=RateLimiter(config.requests_per_minute),
             timeout=(config.connect_timeout_s, config.timeout_s),
-            pool_size=config.max_in_flight,
             seed=config.seed,
+            base_url=b.base_url,
         )
         self._owns_cache = cache is None and config.cache_path is not None
-        self.cache = cache or (LabelCache(config.cache_path, config.store_images)
-                               if config.cache_path else None)
+        self.cache = cache or (LabelCache(config.cache_path, config.store_images,
+                                          config.cache_sync) if config.cache_path else None)
         self.template = prompts.template_id(config.prompt)
         self.label_model = b.label_model or b.model
         self.wire = f"{b.image_format}@{b.image_size or 'native'}"
@@ -91,6 +92,9 @@ class VLMOracle:
         self._queries = 0
         self._sessions = 0
         self._fatal: FatalOracleError | None = None
+        self._closing = False
+        self._memo: collections.OrderedDict[str, prompts.Image] = collections.OrderedDict()
+        self._memo_lock = threading.Lock()
 
     # ------------------------------------------------------------- public API
     def label(self, pairs: PairBatch) -> LabelBatch:
@@ -138,6 +142,7 @@ class VLMOracle:
         return None if cap is None else max(0, cap - self._queries)
 
     def close(self) -> None:
+        self._closing = True
         self._pool.shutdown(wait=True, cancel_futures=True)
         self.transport.close()
         if self._owns_cache and self.cache is not None:
@@ -155,24 +160,30 @@ class VLMOracle:
 
     # ----------------------------------------------------------- batch plumbing
     def _fan_out(self, jobs: list[tuple], assemble) -> cf.Future:
-        """Runs jobs on the pool; one future resolves with ``assemble(results)``."""
+        """Runs jobs on the pool; one future resolves with ``assemble(results)``.
+
+        Rather than one pool task per pair, up to ``max_in_flight`` runner tasks each
+        take the next pair until none is left. A session of 320 pairs costs 64 submits,
+        not 320: with dozens of busy worker threads, every submit from the caller's
+        thread waits for the GIL, and one per pair staggered a session's start by ~1 s.
+        """
         out: cf.Future = cf.Future()
         out.set_running_or_notify_cancel()
         if self._fatal is not None:
             out.set_exception(self._fatal)
             return out
+        if not jobs:
+            out.set_result(assemble([]))
+            return out
         results: list[Any] = [None] * len(jobs)
+        order = iter(range(len(jobs)))
         state = {"remaining": len(jobs), "settled": False}
         lock = threading.Lock()
         before, start = self.stats(), time.monotonic()
 
-        def finish(i: int, fut: cf.Future) -> None:
-            err = fut.exception() if not fut.cancelled() else cf.CancelledError()
+        def settle(err: BaseException | None) -> None:
             with lock:
-                if err is None:
-                    results[i] = fut.result()
-                state["remaining"] -= 1
-                if state["settled"] or (err is None and state["remaining"]):
+                if state["settled"]:
                     return
                 state["settled"] = True
             if err is not None:
@@ -182,10 +193,27 @@ class VLMOracle:
             self._log_session(before, time.monotonic() - start, len(jobs), batch.reasons)
             out.set_result(batch)
 
-        if not jobs:
-            out.set_result(assemble([]))
-        for i, (fn, *args) in enumerate(jobs):
-            self._pool.submit(fn, *args).add_done_callback(lambda f, i=i: finish(i, f))
+        def runner() -> None:
+            while not state["settled"]:
+                with lock:
+                    i = next(order, None)
+                if i is None:
+                    return
+                if self._closing:
+                    return settle(RuntimeError("the oracle was closed before labelling finished"))
+                fn, *args = jobs[i]
+                try:
+                    results[i] = fn(*args)
+                except BaseException as err:  # FatalOracleError, or a bug: fail the session
+                    return settle(err)
+                with lock:
+                    state["remaining"] -= 1
+                    done = state["remaining"] == 0
+                if done:
+                    settle(None)
+
+        for _ in range(min(len(jobs), self.config.max_in_flight)):
+            self._pool.submit(runner)
         return out
 
     def _log_session(self, before: dict, elapsed: float, n: int, reasons: tuple[str, ...]) -> None:
@@ -220,13 +248,29 @@ class VLMOracle:
         self.counters.add("queries")
         return True
 
-    def _encode(self, image: np.ndarray) -> prompts.Image:
+    def _encode(self, sha: str, image: np.ndarray) -> prompts.Image:
+        """Encodes an image once: PNG encoding holds the GIL for milliseconds, and the
+        same frame often appears in several pairs (and twice with the order swap)."""
+        with self._memo_lock:
+            hit = self._memo.get(sha)
+            if hit is not None:
+                self._memo.move_to_end(sha)
+                return hit
         b = self.config.backend
-        return prompts.encode_image(image, b.image_size, b.image_format, b.jpeg_quality)
+        img = prompts.encode_image(image, b.image_size, b.image_format, b.jpeg_quality)
+        with self._memo_lock:
+            self._memo[sha] = img
+            if len(self._memo) > 512:
+                self._memo.popitem(last=False)
+        return img
 
-    def _call(self, model: str, parts: list, stage: str) -> dict[str, Any]:
-        """One HTTP call (or its cached reply), as the dict stored in ``responses``."""
-        body = self.protocol.body(model, parts)
+    def _call(self, model: str, parts: list, stage: str, final: bool = False) -> dict[str, Any]:
+        """One HTTP call (or its cached reply), as the dict stored in ``responses``.
+
+        The reply is committed to the call cache at once, unless ``final``: the last call
+        of a query is committed together with the label (one fsync instead of two).
+        """
+        body = json.dumps(self.protocol.body(model, parts)).encode()  # serialised once
         key = call_key(model, body)
         hit = self.cache.get_call(key) if self.cache is not None else None
         if hit is not None:
@@ -248,12 +292,17 @@ class VLMOracle:
         else:
             cost = comp.tokens_in * price.input_per_mtok / 1e6
             self.counters.add("cost_usd", cost + comp.tokens_out * price.output_per_mtok / 1e6)
+        out = {"stage": stage, "model": model, "text": comp.text, "finish": comp.finish,
+               "tokens_in": comp.tokens_in, "tokens_out": comp.tokens_out,
+               "latency_s": round(latency, 4), "cached": False}
         if self.cache is not None:
-            self.cache.put_call(key, model, comp.text, comp.finish, comp.tokens_in,
-                                comp.tokens_out, latency, raw)
-        return {"stage": stage, "model": model, "text": comp.text, "finish": comp.finish,
-                "tokens_in": comp.tokens_in, "tokens_out": comp.tokens_out,
-                "latency_s": round(latency, 4), "cached": False}
+            row = self.cache.call_row(key, model, comp.text, comp.finish, comp.tokens_in,
+                                      comp.tokens_out, latency, raw)
+            if final:
+                out["_row"] = row
+            else:
+                self.cache.put_rows([row])
+        return out
 
     def _cost(self, calls: list[dict]) -> float | None:
         total = 0.0
@@ -308,10 +357,11 @@ class VLMOracle:
         if not self._reserve():
             self.counters.add(f"reason/{Reason.BUDGET}")
             return PairResult(NO_PREFERENCE, Reason.BUDGET)
-        images = {sha: self._encode(arr) for sha, arr in arrays.items()}
+        images = {sha: self._encode(sha, arr) for sha, arr in arrays.items()}
         calls: list[dict] = []
         try:
             label, score, reason = ask(list(images.values()), calls)
+            rows = [c.pop("_row") for c in calls if "_row" in c]
         except RetriesExhausted as err:
             log.warning("%s", err)
             self.counters.add(f"reason/{Reason.HTTP_ERROR}")
@@ -332,7 +382,7 @@ class VLMOracle:
             tokens_out=sum(c["tokens_out"] for c in calls), cost=self._cost(calls),
             progress_a=_float(pa), progress_b=_float(pb), created=time.time())
         if self.cache is not None:
-            self.cache.put(rec, images)  # committed before anyone sees the label
+            self.cache.put(rec, images, rows)  # committed before anyone sees the label
         self.counters.add(f"reason/{reason}")
         return self._result(rec, cached=False)
 
@@ -351,7 +401,8 @@ class VLMOracle:
         img_a, img_b = images if len(images) == 2 else (images[0], images[0])
         if cfg.prompt == "single_stage":
             calls.append(self._call(cfg.backend.model,
-                                    prompts.single_stage_parts(goal, img_a, img_b), "single"))
+                                    prompts.single_stage_parts(goal, img_a, img_b), "single",
+                                    final=True))
             label, reason = parse_label(calls[-1]["text"], calls[-1]["finish"])
             return label, None, reason
         calls.append(self._call(cfg.backend.model, prompts.analysis_parts(goal, img_a, img_b),
@@ -360,7 +411,7 @@ class VLMOracle:
         if first["finish"] == "refusal" or not (first["text"] or "").strip():
             return NO_PREFERENCE, None, failure_reason(first["text"], first["finish"])
         calls.append(self._call(self.label_model, [prompts.labeling_text(goal, first["text"])],
-                                "labeling"))
+                                "labeling", final=True))
         label, reason = parse_label(calls[-1]["text"], calls[-1]["finish"])
         return label, None, reason
 
@@ -372,6 +423,7 @@ class VLMOracle:
         if first["finish"] == "refusal" or not (first["text"] or "").strip():
             return NO_PREFERENCE, None, failure_reason(first["text"], first["finish"])
         calls.append(self._call(self.label_model,
-                                [prompts.score_labeling_text(goal, first["text"])], "labeling"))
+                                [prompts.score_labeling_text(goal, first["text"])], "labeling",
+                                final=True))
         score, reason = parse_score(calls[-1]["text"], calls[-1]["finish"])
         return NO_PREFERENCE, None if np.isnan(score) else float(score), reason

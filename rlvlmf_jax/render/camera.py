@@ -72,5 +72,7 @@ def world_rays(
       (origin [3], directions [H, W, 3]) in the world frame, unit directions.
     """
     rot = jnp.asarray(cam_xmat, jnp.float32)
-    dirs = jnp.einsum("ij,hwj->hwi", rot, jnp.asarray(local_dirs))
+    loc = jnp.asarray(local_dirs)
+    # R @ d written out: elementwise, so it fuses into the ray cast (no matmul kernel).
+    dirs = loc[..., 0:1] * rot[:, 0] + loc[..., 1:2] * rot[:, 1] + loc[..., 2:3] * rot[:, 2]
     return jnp.asarray(cam_xpos, jnp.float32), dirs

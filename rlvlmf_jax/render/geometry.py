@@ -96,7 +96,7 @@ def world_normal(
     ez = jnp.array([0.0, 0.0, 1.0], jnp.float32)
     n_round = (p - jnp.clip(p[2], -h, h) * ez) * jnp.asarray(table.round_scale)[g]
     q = jnp.abs(p) / jnp.asarray(table.box_size)[g]
-    n_box = jnp.where(q >= jnp.max(q), jnp.sign(p), 0.0)
+    n_box = jnp.where(q >= jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), jnp.sign(p), 0.0)
     cs = jnp.asarray(table.cyl_size)[g]
     on_cap = jnp.abs(jnp.abs(p[2]) - cs[1]) < jnp.abs(jnp.sqrt(p[0] ** 2 + p[1] ** 2) - cs[0])
     n = jnp.where(kind == BOX, n_box, n_round)
@@ -104,5 +104,10 @@ def world_normal(
     n = jnp.where(kind == PLANE, ez, n)
     n = rot[:, 0] * n[0] + rot[:, 1] * n[1] + rot[:, 2] * n[2]  # R n
     n = jnp.where(kind == MESH, -vec, n)
-    n = n / jnp.maximum(jnp.linalg.norm(n), 1e-12)
-    return jnp.where(jnp.dot(n, vec) > 0, -n, n)
+    n = n * jax.lax.rsqrt(jnp.maximum(dot3(n, n), 1e-24))
+    return jnp.where(dot3(n, vec) > 0, -n, n)
+
+
+def dot3(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Dot product of 3-vectors written out (a size-3 reduction would be its own kernel)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]

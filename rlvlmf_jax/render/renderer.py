@@ -9,8 +9,11 @@ primary ray. Everything is pure JAX, so the same code runs on CPU and GPU, under
 Performance notes (why the code is shaped like this):
 
 * Pixels are a ``vmap`` whose ray origin is *not* batched, so the per-geom
-  transform of the camera position (inside ``mjx.ray``) is computed once per
-  image; for shadow rays the light direction is the unbatched input instead.
+  transform of the camera position is computed once per image; for shadow rays
+  the light direction is the unbatched input instead.
+* The ray cast is elementwise arithmetic unrolled over the visible geoms (see
+  ``intersect``), so XLA fuses it into few kernels; vector maths on 3-vectors is
+  written out by component for the same reason (no size-3 reductions).
 * Normals and colours are computed for the winning geom only, from small
   per-geom tables gathered by id.
 * Shadows double the ray cost, so they are a static switch (``shadows=False``
@@ -130,22 +133,21 @@ class Renderer:
         c = self.camera_id
         return camera_lib.world_rays(data.cam_xpos[c], data.cam_xmat[c], self._local_dirs)
 
-    def _surface(self, fr: intersect.Frame, data: mjx.Data, origin: jax.Array, vec: jax.Array):
+    def _surface(self, data: mjx.Data, origin: jax.Array, vec: jax.Array):
         """Distance (inf if none), geom id (-1 if none), hit point and normal of one ray."""
-        dist, gid = intersect.cast(self._scene, fr, data, origin, vec)
+        dist, gid = intersect.cast(self._scene, data, origin, vec)
         point = origin + jnp.where(gid >= 0, dist, 0.0) * vec
         normal = geometry.world_normal(data, self._table, gid, point, vec)
         return dist, gid, point, normal
 
-    def _pixel(self, fr: intersect.Frame, data: mjx.Data, origin: jax.Array, vec: jax.Array):
+    def _pixel(self, data: mjx.Data, origin: jax.Array, vec: jax.Array):
         """Colour (uint8 [3]), depth and geom id of one primary ray."""
         cfg = self.config
-        dist, gid, point, normal = self._surface(fr, data, origin, vec)
+        dist, gid, point, normal = self._surface(data, origin, vec)
         light = jnp.asarray(self._light)
         if cfg.shadows:
-            shadow_dist, _ = intersect.cast(
-                self._scene, fr, data, point + cfg.shadow_eps * normal, light
-            )
+            start = point + cfg.shadow_eps * normal
+            shadow_dist, _ = intersect.cast(self._scene, data, start, light)
             lit = jnp.isinf(shadow_dist).astype(jnp.float32)
         else:
             lit = jnp.float32(1.0)
@@ -158,10 +160,9 @@ class Renderer:
         return shading.to_uint8(color), dist, gid
 
     def _per_pixel(self, fn, data: mjx.Data):
-        """Maps ``fn(frame, data, origin, direction)`` over all pixels (origin unbatched)."""
+        """Maps ``fn(data, origin, direction)`` over all pixels (origin and data unbatched)."""
         origin, dirs = self.rays(data)
-        fr = intersect.frame(self._scene, data)  # per-image geom poses, shared by all rays
-        out = jax.vmap(lambda v: fn(fr, data, origin, v))(dirs.reshape(-1, 3))
+        out = jax.vmap(lambda v: fn(data, origin, v))(dirs.reshape(-1, 3))
         h, w = self.config.height, self.config.width
         return jax.tree.map(lambda x: x.reshape((h, w) + x.shape[1:]), out)
 

@@ -18,6 +18,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from rlvlmf_jax.render.geometry import dot3
+
 _DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
 
 
@@ -65,12 +67,12 @@ def shade(
       light: unit direction from the point towards the light [3].
       lit: 1.0 if the light reaches the point, 0.0 in shadow.
     """
-    n_dot_l = jnp.maximum(jnp.dot(normal, light), 0.0)
+    n_dot_l = jnp.maximum(dot3(normal, light), 0.0)
     color = base * (ambient + diffuse * n_dot_l * lit)
     if specular > 0:
         half = light - view
-        half = half / jnp.maximum(jnp.linalg.norm(half), 1e-12)
-        spec = jnp.maximum(jnp.dot(normal, half), 0.0) ** int(shininess)  # integer_pow
+        n_dot_h = dot3(normal, half) * jax.lax.rsqrt(jnp.maximum(dot3(half, half), 1e-24))
+        spec = jnp.maximum(n_dot_h, 0.0) ** int(shininess)  # integer_pow: a few multiplies
         color = color + specular * spec * lit * (n_dot_l > 0)
     return color
 

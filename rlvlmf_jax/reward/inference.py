@@ -30,8 +30,8 @@ def predict(state: RewardState, frames: jax.Array, chunk_size: int | None = None
         return apply_ensemble(state.net, state.params, frames, mode=state.member_mode)
     lead = frames.shape[:-3]
     flat = frames.reshape((-1,) + frames.shape[-3:])
-    per_frame = jax.lax.map(lambda x: apply_ensemble(state.net, state.params, x, mode=state.member_mode), flat,
-                            batch_size=chunk_size)  # [N, M]
+    score = lambda x: apply_ensemble(state.net, state.params, x, mode=state.member_mode)  # noqa: E731
+    per_frame = jax.lax.map(score, flat, batch_size=chunk_size)  # [N, M]
     return per_frame.T.reshape((state.n_members,) + lead)
 
 

@@ -44,12 +44,85 @@ def _flatten_images(frames: jax.Array) -> tuple[jax.Array, tuple[int, ...]]:
     return frames.reshape((-1,) + frames.shape[-3:]), lead
 
 
+def default_conv_impl() -> str:
+    """``"im2col"`` on the CPU backend, ``"xla"`` elsewhere.
+
+    XLA:CPU runs the weight-gradient convolution ~30x slower inside a loop body (a
+    ``while_loop``, as in :func:`~rlvlmf_jax.reward.trainer.fit`) than outside it
+    (jax-ml/jax#12868); convolutions written as strided slices + one matmul stay fast
+    there. On GPU the native convolution is used.
+    """
+    return "im2col" if jax.default_backend() == "cpu" else "xla"
+
+
+def _resolve(impl: str) -> str:
+    return default_conv_impl() if impl == "auto" else impl
+
+
+def _strided_patches(x: jax.Array, k: int, s: int) -> jax.Array:
+    """VALID k x k patches with stride s as k*k strided slices: ``[N, oh, ow, k*k*C]``
+    (ordered (di, dj, c), matching a ``[k, k, C, F]`` kernel reshaped to ``[k*k*C, F]``)."""
+    oh, ow = (x.shape[1] - k) // s + 1, (x.shape[2] - k) // s + 1
+    cols = [x[:, i:i + s * (oh - 1) + 1:s, j:j + s * (ow - 1) + 1:s, :]
+            for i in range(k) for j in range(k)]
+    return jnp.concatenate(cols, axis=-1)
+
+
+class Conv2D(nn.Module):
+    """2-D convolution, NHWC, symmetric zero ``padding`` then VALID; params like ``nn.Conv``
+    (``kernel [k, k, C_in, F]``, lecun-normal; ``bias [F]``, zeros).
+
+    ``impl``: ``"xla"`` (``lax.conv_general_dilated``), ``"im2col"`` (strided slices +
+    matmul, same numbers) or ``"auto"`` (:func:`default_conv_impl`).
+    """
+
+    features: int
+    kernel_size: int
+    strides: int = 1
+    padding: int = 0
+    use_bias: bool = True
+    impl: str = "auto"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, c = self.kernel_size, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
+        kernel, x = kernel.astype(self.dtype), x.astype(self.dtype)
+        if self.padding:
+            p = self.padding
+            x = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+        if _resolve(self.impl) == "im2col":
+            y = _strided_patches(x, k, self.strides) @ kernel.reshape(k * k * c, self.features)
+        else:
+            y = jax.lax.conv_general_dilated(x, kernel, (self.strides,) * 2, "VALID",
+                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return y
+
+
+def max_pool_3x3_s2(x: jax.Array, impl: str = "auto") -> jax.Array:
+    """3x3 max pool, stride 2, padding 1 (ResNet stem); slices + max under ``im2col``."""
+    if _resolve(impl) != "im2col":
+        return nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+    x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    oh, ow = (x.shape[1] - 3) // 2 + 1, (x.shape[2] - 3) // 2 + 1
+    out = None
+    for i in range(3):
+        for j in range(3):
+            win = x[:, i:i + 2 * (oh - 1) + 1:2, j:j + 2 * (ow - 1) + 1:2, :]
+            out = win if out is None else jnp.maximum(out, win)
+    return out
+
+
 class RewardCNN(nn.Module):
     """The authors' reward CNN: 4 VALID convs with ReLU, flatten, Dense(1), tanh."""
 
     channels: Sequence[int] = (16, 32, 64, 128)
     kernels: Sequence[int] = (5, 3, 3, 3)
     strides: Sequence[int] = (3, 2, 2, 2)
+    conv_impl: str = "auto"  # see Conv2D
     dtype: Any = jnp.float32  # compute dtype (params stay float32)
 
     @nn.compact
@@ -63,7 +136,7 @@ class RewardCNN(nn.Module):
                 f"image {x.shape[1:3]} too small for RewardCNN (VALID convs need >= 47 px a side)")
         x = to_unit_float(x, self.dtype)
         for c, k, s in zip(self.channels, self.kernels, self.strides):
-            x = nn.Conv(c, (k, k), strides=(s, s), padding="VALID", dtype=self.dtype)(x)
+            x = Conv2D(c, k, s, impl=self.conv_impl, dtype=self.dtype)(x)
             x = nn.relu(x)
         x = x.reshape((x.shape[0], -1))
         x = nn.Dense(1, dtype=self.dtype)(x)
@@ -80,19 +153,19 @@ class _BasicBlock(nn.Module):
     features: int
     strides: int
     num_groups: int
+    conv_impl: str
     dtype: Any
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = nn.Conv(self.features, (3, 3), (self.strides,) * 2, padding=((1, 1), (1, 1)),
-                    use_bias=False, dtype=self.dtype)(x)
+        conv = lambda k, s, p: Conv2D(self.features, k, s, p, use_bias=False,  # noqa: E731
+                                      impl=self.conv_impl, dtype=self.dtype)
+        y = conv(3, self.strides, 1)(x)
         y = nn.relu(_group_norm(self.features, self.num_groups, self.dtype)(y))
-        y = nn.Conv(self.features, (3, 3), padding=((1, 1), (1, 1)), use_bias=False,
-                    dtype=self.dtype)(y)
+        y = conv(3, 1, 1)(y)
         y = _group_norm(self.features, self.num_groups, self.dtype)(y)
         if x.shape[-1] != self.features or self.strides != 1:
-            x = nn.Conv(self.features, (1, 1), (self.strides,) * 2, use_bias=False,
-                        dtype=self.dtype)(x)
+            x = conv(1, self.strides, 0)(x)
             x = _group_norm(self.features, self.num_groups, self.dtype)(x)
         return nn.relu(x + y)
 
@@ -107,20 +180,22 @@ class ResNet18(nn.Module):
     width: int = 64
     stage_sizes: Sequence[int] = (2, 2, 2, 2)
     num_groups: int = 32
+    conv_impl: str = "auto"  # see Conv2D
     dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, frames: jax.Array) -> jax.Array:  # [..., h, w, 3] -> [...]
         x, lead = _flatten_images(frames)
         x = to_unit_float(x, self.dtype)
-        x = nn.Conv(self.width, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False,
-                    dtype=self.dtype)(x)
+        x = Conv2D(self.width, 7, 2, 3, use_bias=False, impl=self.conv_impl,
+                   dtype=self.dtype)(x)
         x = nn.relu(_group_norm(self.width, self.num_groups, self.dtype)(x))
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        x = max_pool_3x3_s2(x, self.conv_impl)
         for i, n_blocks in enumerate(self.stage_sizes):
             for j in range(n_blocks):
                 strides = 2 if (i > 0 and j == 0) else 1
-                x = _BasicBlock(self.width * 2**i, strides, self.num_groups, self.dtype)(x)
+                x = _BasicBlock(self.width * 2**i, strides, self.num_groups, self.conv_impl,
+                                self.dtype)(x)
         x = jnp.mean(x, axis=(1, 2))
         x = nn.Dense(1, dtype=self.dtype)(x)
         return jnp.tanh(x[:, 0]).astype(jnp.float32).reshape(lead)

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from rlvlmf_jax.errors import UsageError
+
 IMAGE_SUFFIXES = (".png", ".gif")
 
 
@@ -22,7 +24,7 @@ def check_writable(path: str | Path, suffixes: tuple[str, ...] = IMAGE_SUFFIXES)
     """
     path = Path(path)
     if path.suffix.lower() not in suffixes:
-        raise ValueError(f"{path}: the file name must end in one of {', '.join(suffixes)}")
+        raise UsageError(f"{path}: the file name must end in one of {', '.join(suffixes)}")
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         raise IsADirectoryError(f"{path} is a directory")
