@@ -92,6 +92,11 @@ def device() -> str:
            f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
 
 
+def load() -> str:
+    """The 1-minute load average: other work on a shared machine skews every number."""
+    return f"{os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else "n/a"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--latencies", default="0.5,2", help="mock latencies in seconds")
@@ -103,7 +108,7 @@ def main() -> int:
                         help="in-flight values also measured with the two-stage prompt ('' = none)")
     parser.add_argument("--out", default=str(Path(__file__).with_suffix(".json")))
     args = parser.parse_args()
-    rows = []
+    rows, load_before = [], load()
     for latency in (float(x) for x in args.latencies.split(",")):
         proc, url = start_server(latency)
         try:
@@ -121,9 +126,11 @@ def main() -> int:
             proc.terminate()
             proc.wait(10)
     result = {"benchmark": "oracle_throughput", "device": device(),
+              "load_average": {"before": load_before, "after": load()},
               "time": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
-    print(f"\nDevice: {result['device']}\n")
+    print(f"\nDevice: {result['device']}; 1-min load average {load_before} before, "
+          f"{result['load_average']['after']} after\n")
     print("| prompt | latency (s) | in flight | labels | labels/s | target | ratio | "
           "client CPU (cores) | mock CPU (cores) |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")

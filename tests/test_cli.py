@@ -39,16 +39,20 @@ def test_bad_input_is_one_line_and_nonzero(capsys, tmp_path, monkeypatch, argv, 
 
 
 def test_unwritable_path_is_one_line(capsys, tmp_path):
+    """A read-only folder for ordinary users; /sys, where even root cannot create files."""
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o500)
-    try:
-        with open(locked / "probe", "w"):
-            pytest.skip("running as a user who can write anywhere (root)")
-    except PermissionError:
-        pass
-    code, _, err = run(capsys, "render", "cartpole", "--out", str(locked / "x.png"))
-    assert code == 2 and "cannot write" in err and len(err.strip().splitlines()) == 1
+    for target in (locked / "x.png", "/sys/rlvlmf-test.png"):
+        try:
+            with open(target, "ab"):
+                continue  # writable here (root in a read-only folder): not a test case
+        except OSError:
+            pass
+        code, _, err = run(capsys, "render", "cartpole", "--out", str(target))
+        assert code == 2 and "cannot write" in err and len(err.strip().splitlines()) == 1
+        return
+    pytest.fail("found no unwritable path to test with")
 
 
 def test_no_traceback_from_a_fresh_process(tmp_path):

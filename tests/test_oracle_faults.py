@@ -5,7 +5,6 @@ import json
 import logging
 import time
 import traceback
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -37,7 +36,7 @@ def make_pairs(n=10, seed=0, size=16):
 
 @pytest.fixture
 def server():
-    srv = MockVLMServer(MockConfig(answer="brighter", retry_after_s=0.2, hang_s=1.0,
+    srv = MockVLMServer(MockConfig(answer="brighter", retry_after_s=0.2, hang_s=1.5,
                                    api_key=KEY)).start()
     yield srv
     srv.stop()
@@ -48,7 +47,7 @@ def make_oracle(srv, protocol, monkeypatch, run_dir=None, key=KEY, **kw):
     url = srv.gemini_url if protocol == "gemini" else srv.openai_url
     backend = BackendConfig(name=f"mock-{protocol}", protocol=protocol, base_url=url,
                             model="mock-vlm", api_key_env="FAULT_TEST_KEY")
-    settings = dict(timeout_s=0.3, connect_timeout_s=1.0, backoff_base_s=0.01,
+    settings = dict(timeout_s=0.5, connect_timeout_s=1.0, backoff_base_s=0.01,
                     backoff_max_s=0.05, max_in_flight=4, seed=0,
                     prices=(ModelPrice("mock-vlm", 1.0, 2.0),))
     if run_dir is not None:
@@ -216,3 +215,17 @@ def test_order_swap_keeps_only_consistent_labels(server, monkeypatch):
     with make_oracle(server, "openai", monkeypatch, prompt="single_stage", order_swap=True) as o:
         out = o.label(pairs)
     assert out.labels.tolist() == [-1] * 4 and set(out.reasons) == {"inconsistent"}
+
+
+def test_submit_is_async_and_close_never_strands_a_caller(server, monkeypatch):
+    server.config = dataclasses.replace(server.config, latency_s=0.3)
+    pairs, expected = make_pairs(4)
+    oracle = make_oracle(server, "openai", monkeypatch, prompt="single_stage", max_in_flight=4)
+    start = time.monotonic()
+    future = oracle.submit(pairs)
+    assert time.monotonic() - start < 0.2 and not future.done()  # the caller keeps going
+    np.testing.assert_array_equal(future.result(timeout=10).labels, expected)
+    pending = oracle.submit(make_pairs(8, seed=3)[0])  # more than one wave, then close
+    oracle.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        pending.result(timeout=10)

@@ -26,14 +26,9 @@ the next requests in arrival order) or at random (``error_rate`` over ``error_ki
 from __future__ import annotations
 
 import asyncio
-import base64
 import collections
-import functools
-import hashlib
-import io
 import json
 import random
-import re
 import socket
 import struct
 import threading
@@ -42,18 +37,12 @@ from dataclasses import dataclass
 from http import HTTPStatus
 from typing import NamedTuple
 
-import numpy as np
+from rlvlmf_jax.oracle.mock_rules import RULES, answer_for, read_parts
+
+__all__ = ["FAULTS", "RULES", "MockConfig", "MockVLMServer"]
 
 FAULTS = ("429", "500", "503", "400", "401", "403", "404", "hang", "reset", "badjson",
           "empty", "truncated", "refusal", "garbage")
-RULES = ("first", "second", "none", "brighter", "darker", "random")
-VERDICT = {
-    0: "Image 1 achieves the goal better than Image 2.",
-    1: "Image 2 achieves the goal better than Image 1.",
-    -1: "There is no difference between Image 1 and Image 2 in terms of achieving the goal.",
-}
-
-
 @dataclass(frozen=True)
 class MockConfig:
     """How the mock behaves."""
@@ -76,61 +65,6 @@ class MockConfig:
     """If set, requests must carry this key (Bearer / x-goog-api-key) or get 401/400."""
     seed: int = 0
     """Seed for random faults and latency jitter."""
-
-
-class MockImage:
-    """An image from a request, decoded only if a rule needs its pixels (cheap mock)."""
-
-    def __init__(self, b64: str):
-        self.b64 = b64
-
-    @functools.cached_property
-    def raw(self) -> bytes:
-        return base64.b64decode(self.b64)
-
-    @functools.cached_property
-    def mean(self) -> float:
-        from PIL import Image as PILImage
-
-        return float(np.asarray(PILImage.open(io.BytesIO(self.raw)).convert("RGB")).mean())
-
-
-def verdict(rule: str, image_1: MockImage, image_2: MockImage) -> int:
-    """The scripted preference between two images."""
-    if rule in ("first", "second", "none"):
-        return {"first": 0, "second": 1, "none": -1}[rule]
-    if rule == "random":
-        return int(hashlib.sha256(image_1.raw + image_2.raw).digest()[0] % 2)
-    if abs(image_1.mean - image_2.mean) < 1e-6:
-        return -1
-    return int((image_2.mean > image_1.mean) == (rule == "brighter"))
-
-
-def answer_for(rule: str, texts: str, images: list[MockImage]) -> str:
-    """What the mock model says to a prompt with these texts and images."""
-    pixels = rule in ("brighter", "darker")
-    if len(images) >= 2:
-        pref = verdict(rule, images[0], images[1])
-        # a short id per image keeps each analysis unique, as a real model's would be
-        shown = [f" (#{hashlib.sha1(im.b64.encode()).hexdigest()[:8]}"
-                 + (f", mean brightness {im.mean:.1f})" if pixels else ")") for im in images[:2]]
-        analysis = (f"1. Image 1 shows the scene{shown[0]}.\n"
-                    f"2. Image 2 shows the scene{shown[1]}.\n"
-                    f"3. {VERDICT[pref]}")
-        if "Reply a single line" in texts:  # single-stage prompt: label at the end
-            return analysis + f"\n\n{pref}"
-        return analysis
-    if len(images) == 1:
-        brightness = images[0].mean / 255.0
-        score = brightness if rule != "darker" else 1 - brightness
-        return f"1. The image shows the scene.\n2. I would give it a score of {score:.2f}."
-    if "score the text has given" in texts:
-        m = re.search(r"score of (\d+(?:\.\d+)?)", texts)
-        return m.group(1) if m else "-1"
-    for label, sentence in VERDICT.items():
-        if sentence in texts:
-            return str(label)
-    return "-1"
 
 
 class Action(NamedTuple):
@@ -179,7 +113,7 @@ def handle(owner: MockVLMServer, method: str, path: str, headers: dict[str, str]
     if fault == "badjson":
         return _reply(200, b'{"choices": [{"message": ', delay)
     model = path.split("models/")[-1].split(":")[0] if gemini else request.get("model")
-    texts, images = _read_parts(request, gemini)
+    texts, images = read_parts(request, gemini)
     text = answer_for(owner.config.answer, texts, images)
     finish = "stop"
     if fault == "truncated":
@@ -206,30 +140,6 @@ def handle(owner: MockVLMServer, method: str, path: str, headers: dict[str, str]
                            "total_tokens": tokens_in + tokens_out}}
     owner.count("answered")
     return _reply(200, reply, delay)
-
-
-def _read_parts(request: dict, gemini: bool) -> tuple[str, list[MockImage]]:
-    """All prompt text, and the decoded images in order, from either protocol's body."""
-    texts, images = [], []
-    if gemini:
-        for turn in request.get("contents", []):
-            for part in turn.get("parts", []):
-                if "text" in part:
-                    texts.append(part["text"])
-                blob = part.get("inline_data") or part.get("inlineData")
-                if blob:
-                    images.append(MockImage(blob["data"]))
-    else:
-        for msg in request.get("messages", []):
-            content = msg.get("content")
-            for part in [content] if isinstance(content, str) else content or []:
-                if isinstance(part, str):
-                    texts.append(part)
-                elif part.get("type") == "text":
-                    texts.append(part["text"])
-                elif part.get("type") == "image_url":
-                    images.append(MockImage(part["image_url"]["url"].split(",", 1)[1]))
-    return "".join(texts), images
 
 
 class MockVLMServer:

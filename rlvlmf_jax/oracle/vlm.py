@@ -34,6 +34,7 @@ from rlvlmf_jax.oracle import prompts
 from rlvlmf_jax.oracle.base import NO_PREFERENCE, LabelBatch, PairBatch, Reason, ScoreBatch
 from rlvlmf_jax.oracle.cache import LabelCache, LabelRecord, call_key, image_hash, pair_key
 from rlvlmf_jax.oracle.config import OracleConfig, resolve_api_key
+from rlvlmf_jax.oracle.fanout import Batch
 from rlvlmf_jax.oracle.parse import failure_reason, parse_label, parse_score
 from rlvlmf_jax.oracle.protocols import protocol_for
 from rlvlmf_jax.oracle.transport import (
@@ -93,6 +94,8 @@ class VLMOracle:
         self._sessions = 0
         self._fatal: FatalOracleError | None = None
         self._closing = False
+        self._batches: list[Batch] = []
+        self._batches_lock = threading.Lock()
         self._memo: collections.OrderedDict[str, prompts.Image] = collections.OrderedDict()
         self._memo_lock = threading.Lock()
 
@@ -142,8 +145,12 @@ class VLMOracle:
         return None if cap is None else max(0, cap - self._queries)
 
     def close(self) -> None:
+        """Stops the workers; sessions still queued fail instead of hanging their callers."""
         self._closing = True
         self._pool.shutdown(wait=True, cancel_futures=True)
+        with self._batches_lock:
+            for batch in self._batches:
+                batch.cancel("the oracle was closed before labelling finished")
         self.transport.close()
         if self._owns_cache and self.cache is not None:
             self.cache.close()
@@ -160,75 +167,36 @@ class VLMOracle:
 
     # ----------------------------------------------------------- batch plumbing
     def _fan_out(self, jobs: list[tuple], assemble) -> cf.Future:
-        """Runs jobs on the pool; one future resolves with ``assemble(results)``.
-
-        Rather than one pool task per pair, up to ``max_in_flight`` runner tasks each
-        take the next pair until none is left. A session of 320 pairs costs 64 submits,
-        not 320: with dozens of busy worker threads, every submit from the caller's
-        thread waits for the GIL, and one per pair staggered a session's start by ~1 s.
-        """
-        out: cf.Future = cf.Future()
-        out.set_running_or_notify_cancel()
+        """Runs one session's jobs on the pool (see ``fanout.Batch``) and logs it."""
         if self._fatal is not None:
+            out: cf.Future = cf.Future()
             out.set_exception(self._fatal)
             return out
-        if not jobs:
-            out.set_result(assemble([]))
-            return out
-        results: list[Any] = [None] * len(jobs)
-        order = iter(range(len(jobs)))
-        state = {"remaining": len(jobs), "settled": False}
-        lock = threading.Lock()
         before, start = self.stats(), time.monotonic()
 
-        def settle(err: BaseException | None) -> None:
-            with lock:
-                if state["settled"]:
-                    return
-                state["settled"] = True
-            if err is not None:
-                out.set_exception(err)
-                return
-            batch = assemble(results)
+        def logged(batch) -> None:
             self._log_session(before, time.monotonic() - start, len(jobs), batch.reasons)
-            out.set_result(batch)
 
-        def runner() -> None:
-            while not state["settled"]:
-                with lock:
-                    i = next(order, None)
-                if i is None:
-                    return
-                if self._closing:
-                    return settle(RuntimeError("the oracle was closed before labelling finished"))
-                fn, *args = jobs[i]
-                try:
-                    results[i] = fn(*args)
-                except BaseException as err:  # FatalOracleError, or a bug: fail the session
-                    return settle(err)
-                with lock:
-                    state["remaining"] -= 1
-                    done = state["remaining"] == 0
-                if done:
-                    settle(None)
-
-        for _ in range(min(len(jobs), self.config.max_in_flight)):
-            self._pool.submit(runner)
-        return out
+        batch = Batch(jobs, assemble, logged)
+        with self._batches_lock:
+            self._batches = [b for b in self._batches if not b.done] + [batch]
+        return batch.start(self._pool, self.config.max_in_flight)
 
     def _log_session(self, before: dict, elapsed: float, n: int, reasons: tuple[str, ...]) -> None:
-        self._sessions += 1
+        with self._budget_lock:
+            self._sessions += 1
+            session = self._sessions
         now = self.stats()
         delta = {k: round(v - before.get(k, 0), 6) for k, v in now.items() if v != before.get(k, 0)}
         counts: dict[str, int] = {}
         for r in reasons:
             counts[r] = counts.get(r, 0) + 1
         b = self.config.backend
-        line = {"time": time.time(), "session": self._sessions, "backend": b.name,
+        line = {"time": time.time(), "session": session, "backend": b.name,
                 "model": b.model, "label_model": self.label_model, "prompt": self.config.prompt,
                 "pairs": n, "elapsed_s": round(elapsed, 3), "reasons": counts, **delta,
                 "total_queries": self._queries, "total_cost_usd": round(now.get("cost_usd", 0), 6)}
-        log.info("oracle session %d: %s", self._sessions, json.dumps(line))
+        log.info("oracle session %d: %s", session, json.dumps(line))
         if self.config.log_path:
             path = Path(self.config.log_path)
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -239,6 +207,8 @@ class VLMOracle:
     def _check_fatal(self) -> None:
         if self._fatal is not None:
             raise self._fatal
+        if self._closing:
+            raise RuntimeError("the oracle was closed before labelling finished")
 
     def _reserve(self) -> bool:
         with self._budget_lock:

@@ -158,14 +158,62 @@ _RAY_FN = {
 }
 
 
+def normal_plane(size, p: Vec) -> Vec:
+    return (0.0, 0.0, 1.0)
+
+
+def normal_sphere(size, p: Vec) -> Vec:
+    return p
+
+
+def normal_capsule(size, p: Vec) -> Vec:
+    """Away from the nearest point of the axis segment |z| <= h."""
+    h = size[1]
+    return (p[0], p[1], p[2] - jnp.clip(p[2], -h, h))
+
+
+def normal_ellipsoid(size, p: Vec) -> Vec:
+    """Gradient of sum(x_i^2 / size_i^2)."""
+    return tuple(p[i] * (1.0 / size[i] ** 2) for i in range(3))
+
+
+def normal_cylinder(size, p: Vec) -> Vec:
+    """Side (p_x, p_y, 0) or cap sign(p_z) e_z, whichever surface p lies closer to."""
+    r, h = size[0], size[1]
+    side_err = jnp.abs(p[0] * p[0] + p[1] * p[1] - r * r) * (0.5 / r)  # ~ |rho - r|
+    on_cap = jnp.abs(jnp.abs(p[2]) - h) < side_err
+    zero = jnp.zeros_like(p[0])
+    return (jnp.where(on_cap, zero, p[0]), jnp.where(on_cap, zero, p[1]),
+            jnp.where(on_cap, jnp.sign(p[2]), zero))
+
+
+def normal_box(size, p: Vec) -> Vec:
+    """The face axis of largest |p_i| / size_i."""
+    q = [jnp.abs(p[i]) * (1.0 / size[i]) for i in range(3)]
+    q_max = jnp.maximum(jnp.maximum(q[0], q[1]), q[2])
+    return tuple(jnp.where(q[i] >= q_max, jnp.sign(p[i]), 0.0) for i in range(3))
+
+
+# Local-frame (unnormalised) outward normal at a surface point, by type.
+_NORMAL_FN = {
+    geo.PLANE: normal_plane,
+    geo.SPHERE: normal_sphere,
+    geo.CAPSULE: normal_capsule,
+    geo.ELLIPSOID: normal_ellipsoid,
+    geo.CYLINDER: normal_cylinder,
+    geo.BOX: normal_box,
+}
+
+
 class Scene:
-    """Static description of what rays can hit, built once per renderer.
+    """Static description of what rays can hit and what colour it is, built once.
 
     ``geoms`` lists ``(geom id, type, size as Python floats)`` for every visible
-    primitive, in id order (so ties go to the lower id, as in ``mj_ray``).
+    primitive, in id order (so ties go to the lower id, as in ``mj_ray``);
+    ``colors`` is the base RGB of every geom, background last [ngeom + 1, 3].
     """
 
-    def __init__(self, mj_model: mujoco.MjModel, geomgroup: tuple[bool, ...]):
+    def __init__(self, mj_model: mujoco.MjModel, geomgroup: tuple[bool, ...], colors: np.ndarray):
         vis = geo.visible_geoms(mj_model, geomgroup)
         kind = mj_model.geom_type
         self.geoms = [
@@ -173,6 +221,7 @@ class Scene:
             for g in np.nonzero(vis)[0]
             if int(kind[g]) in _RAY_FN
         ]
+        self.colors = np.asarray(colors, np.float32)
         self.geomgroup = geomgroup
         meshes = vis & (kind == geo.MESH)
         self.mesh_model = None
@@ -193,17 +242,50 @@ def _to_local(rot, pos, pnt, vec) -> tuple[Vec, Vec]:
     return lp, lv
 
 
-def cast(scene: Scene, d: mjx.Data, pnt: jax.Array, vec: jax.Array):
-    """Nearest hit of one ray with unit ``vec``: (distance, inf if none; geom id, -1 if none)."""
+def _cast(scene: Scene, d: mjx.Data, pnt: jax.Array, vec: jax.Array, surface: bool):
+    """The unrolled nearest-hit loop; with ``surface`` it also carries the winner's
+    world normal (unnormalised) and base colour, chosen with ``where`` like the
+    distance: no gather by geom id afterwards, so the whole pixel stays one
+    elementwise computation."""
     dist = jnp.full((), _INF, jnp.float32)
     gid = jnp.full((), -1, jnp.int32)
+    normal = [jnp.zeros((), jnp.float32)] * 2 + [jnp.ones((), jnp.float32)]
+    color = [jnp.full((), c, jnp.float32) for c in scene.colors[-1]]
     for g, k, size in scene.geoms:
-        lp, lv = _to_local(d.geom_xmat[g], d.geom_xpos[g], pnt, vec)
+        rot = d.geom_xmat[g]
+        lp, lv = _to_local(rot, d.geom_xpos[g], pnt, vec)
         t = _RAY_FN[k](size, lp, lv)
         closer = t < dist
         dist, gid = jnp.where(closer, t, dist), jnp.where(closer, g, gid)
+        if surface:
+            hit = tuple(lp[i] + t * lv[i] for i in range(3))
+            n = _NORMAL_FN[k](size, hit)
+            for i in range(3):  # world normal R n, kept if this geom is the nearest
+                ni = rot[i, 0] * n[0] + rot[i, 1] * n[1] + rot[i, 2] * n[2]
+                normal[i] = jnp.where(closer, ni, normal[i])
+                color[i] = jnp.where(closer, float(scene.colors[g, i]), color[i])
     if scene.mesh_model is not None:
         md, mid = mjx.ray(scene.mesh_model, d, pnt, vec, geomgroup=scene.geomgroup)
         closer = (mid >= 0) & (md < dist)
         dist, gid = jnp.where(closer, md, dist), jnp.where(closer, mid, gid)
-    return dist.astype(jnp.float32), gid.astype(jnp.int32)
+        if surface:  # mjx.ray reports no triangle: light meshes as if facing the camera
+            mesh_rgb = jnp.asarray(scene.colors)[jnp.maximum(mid, 0)]
+            for i in range(3):
+                normal[i] = jnp.where(closer, -vec[i], normal[i])
+                color[i] = jnp.where(closer, mesh_rgb[i], color[i])
+    return dist, gid, jnp.stack(normal), jnp.stack(color)
+
+
+def cast(scene: Scene, d: mjx.Data, pnt: jax.Array, vec: jax.Array):
+    """Nearest hit of one ray with unit ``vec``: (distance, inf if none; geom id, -1 if none)."""
+    dist, gid, _, _ = _cast(scene, d, pnt, vec, surface=False)
+    return dist, gid
+
+
+def cast_surface(scene: Scene, d: mjx.Data, pnt: jax.Array, vec: jax.Array):
+    """``cast`` plus what shading needs at the hit: (distance, geom id, unit world
+    normal facing the ray [3], base RGB [3]; the background colour if no hit)."""
+    dist, gid, n, color = _cast(scene, d, pnt, vec, surface=True)
+    n = n * jax.lax.rsqrt(jnp.maximum(geo.dot3(n, n), 1e-24))
+    n = jnp.where(geo.dot3(n, vec) > 0, -n, n)
+    return dist, gid, n, color

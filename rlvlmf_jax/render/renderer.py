@@ -14,8 +14,9 @@ Performance notes (why the code is shaped like this):
 * The ray cast is elementwise arithmetic unrolled over the visible geoms (see
   ``intersect``), so XLA fuses it into few kernels; vector maths on 3-vectors is
   written out by component for the same reason (no size-3 reductions).
-* Normals and colours are computed for the winning geom only, from small
-  per-geom tables gathered by id.
+* Normals and colours ride along in the same loop, picked with ``where`` like
+  the distance, so there is no gather by geom id and the whole pixel is one
+  elementwise computation XLA can fuse.
 * Shadows double the ray cost, so they are a static switch (``shadows=False``
   traces no shadow ray at all).
 """
@@ -32,7 +33,7 @@ import numpy as np
 from mujoco import mjx
 
 from rlvlmf_jax.render import camera as camera_lib
-from rlvlmf_jax.render import geometry, intersect, shading
+from rlvlmf_jax.render import intersect, shading
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,9 +107,8 @@ class Renderer:
         self.config = cfg = dataclasses.replace(config or RenderConfig(), **fields)
         self.camera_id = camera_lib.camera_id(mj_model, cfg.camera)
         self.geomgroup = tuple(g not in cfg.hidden_groups for g in range(mujoco.mjNGROUP))
-        self._scene = intersect.Scene(mj_model, self.geomgroup)
-        self._table = geometry.geom_table(mj_model)
-        self._colors = shading.geom_colors(mj_model, cfg.background)
+        colors = shading.geom_colors(mj_model, cfg.background)
+        self._scene = intersect.Scene(mj_model, self.geomgroup, colors)
         self._local_dirs = camera_lib.camera_frame_directions(
             cfg.width, cfg.height, float(mj_model.cam_fovy[self.camera_id])
         )
@@ -133,31 +133,25 @@ class Renderer:
         c = self.camera_id
         return camera_lib.world_rays(data.cam_xpos[c], data.cam_xmat[c], self._local_dirs)
 
-    def _surface(self, data: mjx.Data, origin: jax.Array, vec: jax.Array):
-        """Distance (inf if none), geom id (-1 if none), hit point and normal of one ray."""
-        dist, gid = intersect.cast(self._scene, data, origin, vec)
-        point = origin + jnp.where(gid >= 0, dist, 0.0) * vec
-        normal = geometry.world_normal(data, self._table, gid, point, vec)
-        return dist, gid, point, normal
-
     def _pixel(self, data: mjx.Data, origin: jax.Array, vec: jax.Array):
         """Colour (uint8 [3]), depth and geom id of one primary ray."""
         cfg = self.config
-        dist, gid, point, normal = self._surface(data, origin, vec)
+        dist, gid, normal, base = intersect.cast_surface(self._scene, data, origin, vec)
         light = jnp.asarray(self._light)
         if cfg.shadows:
-            start = point + cfg.shadow_eps * normal
+            start = origin + jnp.where(gid >= 0, dist, 0.0) * vec + cfg.shadow_eps * normal
             shadow_dist, _ = intersect.cast(self._scene, data, start, light)
             lit = jnp.isinf(shadow_dist).astype(jnp.float32)
         else:
             lit = jnp.float32(1.0)
-        colors = jnp.asarray(self._colors)
         color = shading.shade(
-            colors[gid], normal, vec, light, lit,
-            cfg.ambient, cfg.diffuse, cfg.specular, cfg.shininess,
+            base, normal, vec, light, lit, cfg.ambient, cfg.diffuse, cfg.specular, cfg.shininess
         )
-        color = jnp.where(gid >= 0, color, colors[-1])
-        return shading.to_uint8(color), dist, gid
+        color = jnp.where(gid >= 0, color, base)  # base is the background colour there
+        # One packed result per pixel: a single output keeps XLA from fusing a copy
+        # of the whole pixel computation into each of three outputs.
+        rgb255 = jnp.floor(jnp.clip(color, 0.0, 1.0) * 255.0 + 0.5)
+        return jnp.concatenate([rgb255, dist[None], gid.astype(jnp.float32)[None]])
 
     def _per_pixel(self, fn, data: mjx.Data):
         """Maps ``fn(data, origin, direction)`` over all pixels (origin and data unbatched)."""
@@ -167,12 +161,15 @@ class Renderer:
         return jax.tree.map(lambda x: x.reshape((h, w) + x.shape[1:]), out)
 
     def _render(self, data: mjx.Data) -> Image:
-        return Image(*self._per_pixel(self._pixel, data))
+        packed = self._per_pixel(self._pixel, data)  # [H, W, 5]
+        rgb = packed[..., :3].astype(jnp.uint8)
+        return Image(rgb, packed[..., 3], packed[..., 4].astype(jnp.int32))
 
     def normals(self, data: mjx.Data) -> jax.Array:
         """World-frame unit surface normals [H, W, 3] facing the camera (for checks and
         debugging; background pixels hold an arbitrary unit vector)."""
-        return self._per_pixel(self._surface, data)[3]
+        cast = lambda d, o, v: intersect.cast_surface(self._scene, d, o, v)  # noqa: E731
+        return self._per_pixel(cast, data)[2]
 
     def __repr__(self) -> str:
         c = self.config

@@ -17,20 +17,23 @@ from rlvlmf_jax.reward.losses import (EQUAL, NO_PREFERENCE, LossAux, PreferenceB
                                       preference_weights, score_regression_loss,
                                       score_to_unit, segment_returns)
 from rlvlmf_jax.reward.metrics import evaluate, pair_accuracy, rankdata, spearman
-from rlvlmf_jax.reward.networks import (ResNet18, RewardCNN, apply_ensemble, init_ensemble,
-                                        make_network, to_unit_float)
+from rlvlmf_jax.reward.networks import (Conv2D, ResNet18, RewardCNN, apply_ensemble,
+                                        default_conv_impl, default_member_mode, init_ensemble,
+                                        make_network, map_members, to_unit_float)
+from rlvlmf_jax.reward.synthetic import preference_labels, progress_bar_frames
 from rlvlmf_jax.reward.trainer import (PreferenceDataset, RewardState, ScoreDataset,
                                        create_reward_state, fit, fit_loop,
                                        make_preference_dataset, make_score_dataset,
                                        train_step, update)
 
 __all__ = [
-    "EQUAL", "NO_PREFERENCE", "LossAux", "PreferenceBatch", "PreferenceDataset", "ResNet18",
+    "Conv2D", "EQUAL", "NO_PREFERENCE", "LossAux", "PreferenceBatch", "PreferenceDataset", "ResNet18",
     "RewardCNN", "RewardState", "ScoreBatch", "ScoreDataset", "apply_ensemble",
-    "bradley_terry_logits", "bradley_terry_loss", "create_reward_state", "disagreement",
+    "bradley_terry_logits", "bradley_terry_loss", "create_reward_state", "default_conv_impl",
+    "default_member_mode", "disagreement",
     "evaluate", "fit", "fit_loop", "init_ensemble", "make_network",
-    "make_preference_dataset", "make_score_dataset", "pair_accuracy", "predict",
+    "make_preference_dataset", "make_score_dataset", "map_members", "pair_accuracy", "predict",
     "preference_disagreement", "preference_entropy", "preference_probs",
-    "preference_weights", "rankdata", "reward", "score_regression_loss", "score_to_unit",
+    "preference_labels", "preference_weights", "progress_bar_frames", "rankdata", "reward", "score_regression_loss", "score_to_unit",
     "segment_returns", "spearman", "to_unit_float", "train_step", "update",
 ]

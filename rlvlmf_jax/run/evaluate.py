@@ -46,7 +46,7 @@ def load_policy(run_dir: Path, step: int | None = None):
 def evaluate_run(run_dir: Path, episodes: int | None = None, step: int | None = None) -> dict:
     config, trainer, sac, step = load_policy(run_dir, step)
     episodes = episodes or config.eval.episodes
-    ev = jax.jit(trainer.evaluate, static_argnums=2)(sac, loop.eval_key(config, step), episodes)
+    ev = trainer.evaluate_jit(sac, loop.eval_key(config, step), episodes)
     out: dict[str, Any] = {"step": step, "episodes": episodes}
     for key, values in jax.device_get(ev).items():
         mean, stderr, per_seed = summarize(values)
@@ -65,15 +65,23 @@ def episode_frames(
     one = jax.tree.map(lambda x: x[seed_index], sac)
     key = jax.random.fold_in(loop.eval_key(config, step), seed_index)
     task = trainer.task
-    rollout_fn = jax.jit(
-        lambda s, k: rollout.eval_rollout(task, s, k, episodes, keep_frames=True).frames
-    )
-    frames = rollout_fn(one, key)  # FrameState [T + 1, E]
+    rollout_fn = jax.jit(lambda s, k: rollout.eval_rollout(task, s, k, episodes, True))
+    r = rollout_fn(one, key)
     size = size or getattr(task, "vlm_image_size", 128)
-    images = np.asarray(task.render(frames, size))  # [T + 1, E, H, W, 3]
+    try:
+        images = np.array(task.render(r.frames, size))  # [T + 1, E, H, W, 3]
+    except (NotImplementedError, AttributeError, TypeError, ValueError) as err:
+        raise RenderError(f"the task's renderer failed ({type(err).__name__}: {err})") from err
+    alive = np.asarray(r.alive) > 0  # [T, E]
+    for t in range(1, images.shape[0]):  # an episode that ended holds its last frame
+        images[t, ~alive[t - 1]] = images[t - 1, ~alive[t - 1]]
     t, e, h, w, c = images.shape
     tiled = images.transpose(0, 2, 1, 3, 4).reshape(t, h, e * w, c)
     return tiled, float(getattr(task, "dt", 0.05))
+
+
+class RenderError(RuntimeError):
+    """The task could not draw its frames (e.g. no renderer for this task yet)."""
 
 
 def write_gif(frames: np.ndarray, path: Path, seconds_per_frame: float) -> None:
@@ -131,9 +139,10 @@ def run_eval(
     if gif:
         try:
             frames, dt = episode_frames(run_dir, seed_index, gif_episodes, size)
+        except RenderError as err:
+            problems.append(f"no GIF: {err}")
+        else:
             write_gif(frames, out_dir / "episodes.gif", dt)
-        except (NotImplementedError, AttributeError, TypeError, ValueError) as err:
-            problems.append(f"no GIF: the task's renderer failed ({type(err).__name__}: {err})")
     return results, problems
 
 

@@ -18,6 +18,7 @@ Run directory::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -48,10 +49,18 @@ class RunResult:
 
 
 def make_trainer(config: cfg.RunConfig, task: Any | None = None) -> Trainer:
+    """The trainer of ``config``; without an explicit ``task``, trainers (and so their
+    compiled programs) are shared by runs of the same task and learner settings."""
+    if task is not None:
+        return Trainer(task, config.sac, config.train, REWARD_SOURCES[config.reward])
+    return _cached_trainer(config.task, config.reward, config.sac, config.train)
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_trainer(task_name: str, reward: str, sac, train) -> Trainer:
     from rlvlmf_jax import envs
 
-    task = task if task is not None else envs.make(config.task)
-    return Trainer(task, config.sac, config.train, REWARD_SOURCES[config.reward])
+    return Trainer(envs.make(task_name), sac, train, REWARD_SOURCES[reward])
 
 
 def eval_key(config: cfg.RunConfig, env_steps: int) -> jax.Array:
@@ -118,9 +127,9 @@ def train(
     logger = MetricsLogger(run_dir, config.log.tensorboard, resume_step=env_steps if resume else None)
 
     t0 = time.perf_counter()
-    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
+    chunk = trainer.compiled_chunk(state)
     compile_s = time.perf_counter() - t0
-    evaluate = jax.jit(trainer.evaluate, static_argnums=2)
+    evaluate = trainer.evaluate_jit
     logger.log(env_steps, {}, {"time/compile_s": compile_s})
 
     bar = _progress(config, env_steps)

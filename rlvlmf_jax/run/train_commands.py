@@ -14,6 +14,7 @@ and meaning.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -142,6 +143,7 @@ def _train(args) -> int:
 
     from rlvlmf_jax.run import loop
 
+    enable_compile_cache()
     try:
         result = loop.train(config, run_dir, resume=bool(args.resume))
     except cfg.ConfigError as err:
@@ -159,6 +161,22 @@ def _train(args) -> int:
     return 0
 
 
+def enable_compile_cache() -> None:
+    """Keeps compiled XLA programs in ``~/.cache/rlvlmf-jax/xla`` so that a second run
+    of the same configuration (a resumed one, say) skips most of the compile time.
+    ``JAX_COMPILATION_CACHE_DIR`` picks another place; ``RLVLMF_COMPILE_CACHE=0``
+    turns it off."""
+    if os.environ.get("RLVLMF_COMPILE_CACHE", "1") == "0":
+        return
+    import jax
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
+        return
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    jax.config.update("jax_compilation_cache_dir", str(root / "rlvlmf-jax" / "xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def _check_task(task: str) -> None:
     from rlvlmf_jax import envs
 
@@ -173,6 +191,7 @@ def _eval(args) -> int:
     run_dir = Path(args.run_dir)
     if not (run_dir / "config.json").is_file():
         raise UsageError(f"{run_dir} holds no run (no config.json)")
+    enable_compile_cache()
     try:
         results, problems = evaluate.run_eval(
             run_dir,

@@ -155,6 +155,10 @@ def polyak(target: Any, online: Any, tau: jax.Array | float) -> Any:
     return jax.tree.map(lambda t, o: t + tau * (o - t), target, online)
 
 
+def _norm(tree: Any) -> jax.Array:
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
+
+
 def _select(flag: jax.Array, new: Any, old: Any) -> Any:
     return jax.tree.map(lambda n, o: jnp.where(flag, n, o), new, old)
 
@@ -215,10 +219,10 @@ def update(state: SACState, batch: Batch) -> tuple[SACState, dict[str, jax.Array
     )
     metrics = {
         "critic/loss": c_loss,
-        "critic/grad_norm": optax.global_norm(c_grads),
+        "critic/grad_norm": _norm(c_grads),
         **c_aux,
         "actor/loss": a_loss,
-        "actor/grad_norm": optax.global_norm(a_grads),
+        "actor/grad_norm": _norm(a_grads),
         "actor/entropy": -jnp.mean(log_prob),
         "alpha/value": jnp.exp(log_alpha),
         "alpha/loss": t_loss,

@@ -132,6 +132,18 @@ class Trainer:
         self.config = train_config
         self.reward_fn = reward_fn
         self.reward_init = reward_init or (lambda key: ())
+        self._chunk_jit = jax.jit(self.chunk, donate_argnums=0)
+        self._compiled: dict[Any, Any] = {}
+        self.evaluate_jit = jax.jit(self.evaluate, static_argnums=2)
+
+    def compiled_chunk(self, state: TrainState):
+        """The chunk compiled (ahead of time, once per state shape) for ``state``;
+        call it as ``state, metrics = compiled(state)`` (``state`` is donated)."""
+        leaves, treedef = jax.tree.flatten(state)
+        key = (treedef, tuple((x.shape, str(x.dtype)) for x in leaves))
+        if key not in self._compiled:
+            self._compiled[key] = self._chunk_jit.lower(state).compile()
+        return self._compiled[key]
 
     # ------------------------------------------------------------------ state
     def init(self, key: jax.Array, num_seeds: int) -> TrainState:

@@ -1,0 +1,136 @@
+"""The compiled training chunk on a probe task: tracing, auto-reset, done flags,
+update schedule, reward sources."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rlvlmf_jax.sac import SACConfig, TrainConfig, Trainer, probes, rollout
+
+SAC = SACConfig(actor_hidden=(8, 8), critic_hidden=(8, 8), batch_size=16)
+TRAIN = TrainConfig(
+    num_envs=4, updates_per_step=0.5, learning_starts=40, buffer_capacity=400, chunk_steps=40
+)
+SEEDS, CHUNKS = 2, 3
+
+
+def _reward_fn(params, t):
+    """A stand-in for a learned reward: depends on its params and the frame state."""
+    return params["w"] * t.next_frame.qpos[..., 0] + params["b"]
+
+
+def _reward_init(key):
+    return {"w": jax.random.uniform(key, ()), "b": jnp.float32(0.25)}
+
+
+@pytest.fixture(scope="module")
+def run():
+    task = probes.WallProbe(horizon=7)
+    trainer = Trainer(task, SAC, TRAIN, reward_fn=_reward_fn, reward_init=_reward_init)
+    chunk = jax.jit(chex.assert_max_traces(trainer.chunk, n=1), donate_argnums=0)
+    state = trainer.init(jax.random.PRNGKey(0), SEEDS)
+    history = []
+    for _ in range(CHUNKS):
+        state, metrics = chunk(state)  # a retrace would fail here
+        history.append(jax.device_get(metrics))
+    return trainer, state, history
+
+
+def test_counters_and_metric_shapes(run):
+    _, state, history = run
+    assert int(state.env_steps) == CHUNKS * TRAIN.chunk_steps
+    assert int(state.chunks) == CHUNKS
+    for metrics in history:
+        for key in ("critic/loss", "actor/loss", "alpha/value", "train/episode_return",
+                    "train/updates", "replay/size"):
+            assert metrics[key].shape == (SEEDS,), key
+    np.testing.assert_array_equal(history[-1]["replay/size"], CHUNKS * TRAIN.chunk_steps)
+
+
+def test_update_schedule(run):
+    _, state, history = run
+    # Chunk 0 is all warm-up (learning_starts = 40 = one chunk): no updates, NaN losses.
+    np.testing.assert_array_equal(history[0]["train/updates"], 0)
+    assert np.isnan(history[0]["critic/loss"]).all()
+    # Then 4 envs x 0.5 updates per step = 2 updates per iteration, 10 iterations.
+    for metrics in history[1:]:
+        np.testing.assert_array_equal(metrics["train/updates"], 20)
+        assert np.isfinite(metrics["critic/loss"]).all()
+    np.testing.assert_array_equal(np.asarray(state.seeds.sac.step), 40)
+
+
+def _stored(state):
+    """Transitions in write order, per seed and env: leaves [S, T, N, ...]."""
+    data = state.seeds.replay.data
+    n, steps = TRAIN.num_envs, CHUNKS * TRAIN.chunk_steps
+    return jax.tree.map(
+        lambda x: np.asarray(x)[:, :steps].reshape((SEEDS, steps // n, n) + x.shape[2:]),
+        data,
+    )
+
+
+def test_done_flags_termination_vs_truncation(run):
+    _, state, _ = run
+    t = _stored(state)
+    hit_wall = np.abs(t.next_obs[..., 0]) >= 1.0
+    np.testing.assert_array_equal(t.terminated > 0, hit_wall)
+    assert not np.any((t.terminated > 0) & (t.truncated > 0))
+    assert t.terminated.sum() > 0 and t.truncated.sum() > 0  # both happened
+
+
+def test_auto_reset_keeps_true_next_obs(run):
+    _, state, _ = run
+    t = _stored(state)
+    # The goal (obs[1]) is fixed within an episode: a terminal transition's next_obs
+    # belongs to the finished episode, not to the freshly reset one.
+    np.testing.assert_array_equal(t.next_obs[..., 1], t.obs[..., 1])
+    done = (t.terminated + t.truncated) > 0
+    cont = ~done[:, :-1]
+    # Within an episode the next step starts where the last one ended ...
+    np.testing.assert_array_equal(t.obs[:, 1:][cont], t.next_obs[:, :-1][cont])
+    # ... and after a done the env restarted with a new goal.
+    assert np.all(t.obs[:, 1:][~cont][:, 1] != t.next_obs[:, :-1][~cont][:, 1])
+    episode_steps = np.asarray(state.seeds.env.info["steps"])
+    assert episode_steps.max() <= 7
+
+
+def test_reward_fn_fills_the_reward_slot(run):
+    _, state, _ = run
+    t = _stored(state)
+    w = np.asarray(state.seeds.reward_params["w"])[:, None, None]
+    np.testing.assert_allclose(t.reward, w * t.next_frame.qpos[..., 0] + 0.25, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(t.gt_reward, -np.abs(t.next_obs[..., 0] - t.next_obs[..., 1]),
+                               rtol=1e-6, atol=1e-6)
+
+
+def test_seeds_are_independent(run):
+    _, state, _ = run
+    k = np.asarray(jax.tree.leaves(state.seeds.sac.actor_params)[0])
+    assert not np.allclose(k[0], k[1])
+
+
+def test_gt_sources():
+    t = rollout.Transition(*(jnp.arange(3.0) for _ in range(8)), next_frame=None)
+    t = t._replace(gt_reward=jnp.array([-1.0, -2.0, -3.0]), success=jnp.array([0.0, 1.0, 1.0]))
+    np.testing.assert_array_equal(np.asarray(rollout.gt_reward((), t)), [-1, -2, -3])
+    np.testing.assert_array_equal(np.asarray(rollout.sparse_reward((), t)), [0, 1, 1])
+
+
+def test_eval_reports_per_seed(run):
+    trainer, state, _ = run
+    ev = jax.jit(trainer.evaluate, static_argnums=2)(state.seeds.sac, jax.random.PRNGKey(5), 3)
+    assert ev["eval/success_rate"].shape == (SEEDS,)
+    assert np.all((0 <= np.asarray(ev["eval/success_rate"])) & (ev["eval/success_rate"] <= 1))
+
+
+def test_fractional_and_bad_update_ratios():
+    assert TrainConfig(num_envs=2, updates_per_step=0.25).update_every == 2
+    assert TrainConfig(num_envs=8, updates_per_step=2).updates_per_iteration == 16
+    with pytest.raises(ValueError, match="whole number"):
+        TrainConfig(num_envs=4, updates_per_step=0.3).validate()
+    with pytest.raises(ValueError, match="multiple"):
+        TrainConfig(num_envs=3, chunk_steps=10).validate()

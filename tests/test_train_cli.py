@@ -1,0 +1,100 @@
+"""`rlvlmf train` / `rlvlmf eval` end to end on a probe task, and their errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from rlvlmf_jax import cli
+from rlvlmf_jax.run import config as cfg
+from rlvlmf_jax.sac import probes
+
+probes.register()
+
+TINY = [
+    "sac.actor_hidden=8,8",
+    "sac.critic_hidden=[8, 8]",
+    "sac.batch_size=16",
+    "train.num_envs=4",
+    "train.learning_starts=40",
+    "train.buffer_capacity=200",
+    "train.chunk_steps=40",
+    "eval.episodes=2",
+    "log.progress=false",
+]
+
+
+@pytest.fixture(autouse=True)
+def _no_persistent_cache(monkeypatch):
+    monkeypatch.setenv("RLVLMF_COMPILE_CACHE", "0")
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run"
+    # Overrides on both sides of the options.
+    argv = ["train", "probe-point", TINY[0], "--reward", "sparse", "--seeds", "2",
+            "--steps", "80", "--out", str(out), *TINY[1:]]
+    assert cli.main(argv) == 0
+    return out
+
+
+def test_train_writes_a_run(run_dir):
+    config = cfg.load(run_dir / "config.json")
+    assert config.reward == "sparse" and config.seeds == 2 and config.steps == 80
+    assert config.sac.critic_hidden == (8, 8)
+    assert (run_dir / "summary.json").is_file()
+    assert (run_dir / "checkpoints" / "80").is_dir()
+
+
+def test_resume_extends_a_finished_run(run_dir):
+    assert cli.main(["train", "--resume", str(run_dir), "--steps", "120"]) == 0
+    records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in records if "train/episodes" in r]
+    assert steps == [40, 80, 120]
+    assert cfg.load(run_dir / "config.json").steps == 120
+
+
+def test_eval_writes_results_gif_and_curve(run_dir, capsys):
+    assert cli.main(["eval", str(run_dir), "--gif-episodes", "2", "--size", "16"]) == 0
+    out = capsys.readouterr().out
+    assert "eval/success_rate" in out
+    results = json.loads((run_dir / "eval" / "results.json").read_text())
+    assert len(results["eval/return"]["per_seed"]) == 2
+    from PIL import Image
+
+    gif = Image.open(run_dir / "eval" / "episodes.gif")
+    assert gif.size == (32, 16) and gif.n_frames > 1  # two 16-px episodes side by side
+    assert (run_dir / "eval" / "learning_curve.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["train", "probe-point", "sac.batch_sise=3"], "unknown config key 'sac.batch_sise'"),
+        (["train", "probe-point", "sac.batch_size=big"], "sac.batch_size expects an integer"),
+        (["train", "probe-point", "sac.tau=2"], "sac.tau must be in (0, 1]"),
+        (["train", "probe-point", "--steps", "1001"], "multiple of train.chunk_steps"),
+        (["train", "probe-point", "train.num_envs=3"], "multiple of train.num_envs"),
+        (["train", "no-such-task"], "unknown task 'no-such-task'"),
+        (["train", "probe-point", "--config", "nope"], "no preset 'nope'"),
+        (["train", "probe-point", "sac"], "expected KEY=VALUE"),
+        (["eval", "/nonexistent/run"], "holds no run"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(argv, message, capsys):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+
+
+def test_presets_resolve():
+    c = cfg.resolve("cartpole")  # picks configs/cartpole.toml by the task's name
+    assert c.preset == "cartpole" and c.sac.actor_hidden == (1024, 1024)
+    assert c.sac.batch_size == 1024 and c.sac.actor_lr == 5e-4
+    m = cfg.resolve("probe-point", preset="metaworld")
+    assert m.sac.critic_hidden == (256, 256, 256) and m.sac.batch_size == 512
+    assert cfg.resolve("probe-point").sac == cfg.SACConfig()  # defaults, no preset
+    docs = cfg.field_docs(cfg.SACConfig)
+    assert all(docs.get(f) for f in cfg.SACConfig.__dataclass_fields__)

@@ -1,0 +1,114 @@
+"""Checkpoints and resumption: a stopped-and-resumed run equals the uninterrupted one."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from rlvlmf_jax.run import config as cfg
+from rlvlmf_jax.run import loop
+from rlvlmf_jax.run.checkpoint import Checkpointer
+from rlvlmf_jax.sac import probes
+
+probes.register()
+
+OVERRIDES = {
+    "steps": 160,
+    "seeds": 2,
+    "sac.actor_hidden": "8,8",
+    "sac.critic_hidden": "8,8",
+    "sac.batch_size": 16,
+    "train.num_envs": 4,
+    "train.updates_per_step": 0.5,
+    "train.learning_starts": 40,
+    "train.buffer_capacity": 100,  # wraps around during the run
+    "train.chunk_steps": 40,
+    "eval.every": 80,
+    "eval.episodes": 3,
+    "log.checkpoint_every": 80,
+    "log.progress": "false",
+}
+
+
+def _config(**extra):
+    return cfg.resolve("probe-point-wall", "gt", overrides={**OVERRIDES, **extra})
+
+
+def _train_records(run_dir):
+    records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if not k.startswith("time")}
+            for r in records if "train/episodes" in r]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("full")
+    return loop.train(_config(), run_dir / "run")
+
+
+def test_stopped_and_resumed_run_equals_uninterrupted(uninterrupted, tmp_path):
+    run_dir = tmp_path / "run"
+    first = loop.train(_config(), run_dir, max_chunks=3)  # stops after step 120
+    assert first.env_steps == 120
+    assert Checkpointer(run_dir / "checkpoints").latest_step() == 80
+    resumed = loop.train(_config(), run_dir, resume=True)
+    assert resumed.env_steps == 160
+
+    a, b = uninterrupted.state, resumed.state
+    for x, y in zip(jax.tree.leaves(a.seeds.sac), jax.tree.leaves(b.seeds.sac)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):  # buffers, envs, keys too
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # The log reads as one run: the chunk logged after the checkpoint by the stopped
+    # call was dropped and written again, identically.
+    assert _train_records(run_dir) == _train_records(uninterrupted.run_dir)
+    for key in ("eval/return", "eval/success_rate"):
+        np.testing.assert_array_equal(uninterrupted.final_eval[key], resumed.final_eval[key])
+
+
+def test_checkpoint_holds_full_state_and_ignores_partial_saves(uninterrupted):
+    ckpt_dir = uninterrupted.run_dir / "checkpoints"
+    # A save killed half-way leaves orbax's temporary directory behind.
+    (ckpt_dir / "999.orbax-checkpoint-tmp-1234").mkdir()
+    (ckpt_dir / "999.orbax-checkpoint-tmp-1234" / "junk").write_text("partial")
+    ckpt = Checkpointer(ckpt_dir)
+    assert ckpt.latest_step() == 160
+    assert ckpt.all_steps() == [80, 160]
+    trainer = loop.make_trainer(_config())
+    state, meta = ckpt.restore(160, loop.abstract_state(trainer, _config()))
+    assert meta["step"] == 160
+    for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(uninterrupted.state)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # Policy-only restore leaves the replay buffers abstract.
+    light, _ = ckpt.restore(160, loop.abstract_state(trainer, _config()), items=("state",))
+    assert isinstance(light.seeds.replay.data.obs, jax.ShapeDtypeStruct)
+    np.testing.assert_array_equal(
+        np.asarray(light.seeds.sac.log_alpha), np.asarray(state.seeds.sac.log_alpha)
+    )
+    ckpt.close()
+
+
+def test_resume_refuses_a_changed_config(uninterrupted):
+    with pytest.raises(cfg.ConfigError, match="sac.batch_size"):
+        loop.train(_config(**{"sac.batch_size": 32}), uninterrupted.run_dir, resume=True)
+
+
+def test_fresh_run_refuses_an_existing_run_dir(uninterrupted):
+    with pytest.raises(cfg.ConfigError, match="--resume"):
+        loop.train(_config(), uninterrupted.run_dir)
+
+
+def test_run_dir_layout(uninterrupted):
+    d = uninterrupted.run_dir
+    assert cfg.load(d / "config.json") == _config()
+    about = json.loads((d / "config.json").read_text())["_about"]
+    assert about["task"]["name"] == "probe-point-wall"
+    assert list((d / "tb").glob("events.out.tfevents.*"))
+    summary = json.loads((d / "summary.json").read_text())
+    assert summary["env_steps"] == 160
+    assert set(summary["eval/success_rate"]) == {"mean", "stderr", "per_seed"}
+    last = _train_records(d)[-1]
+    assert last["step"] == 160 and len(last["critic/loss/per_seed"]) == 2
