@@ -24,7 +24,6 @@
       <geom name="case_left" type="box" pos="-0.11 0 0.084" size="0.008 0.1 0.084" material="cabinet"/>
       <geom name="case_right" type="box" pos="0.11 0 0.084" size="0.008 0.1 0.084" material="cabinet"/>
       <geom name="case_back" type="box" pos="0 0.092 0.076" size="0.102 0.008 0.076" material="cabinet"/>
-      <geom name="case_bottom" type="box" pos="0 -0.008 0.014" size="0.102 0.092 0.014" material="cabinet"/>
       <geom name="case_top" type="box" pos="0 0 0.16" size="0.102 0.1 0.008" material="cabinet"/>
     </body>
     <body name="drawer_link" pos="0 0.89 0.09">
@@ -32,7 +31,6 @@
       <joint name="goal_slidey" type="slide" axis="0 1 0" range="-0.16 0" damping="2" armature="0.001"/>
       <inertial pos="0 -0.01 0" mass="0.38" diaginertia="0.0015 0.0015 0.0015"/>
       <geom name="drawer_front" type="box" pos="0 -0.082 0.008" size="0.1 0.008 0.052" material="drawer"/>
-      <geom name="drawer_back" type="box" pos="0 0.082 0.008" size="0.1 0.008 0.052" material="drawer"/>
       <geom name="drawer_left" type="box" pos="-0.092 0 0.008" size="0.008 0.074 0.052" material="drawer"/>
       <geom name="drawer_right" type="box" pos="0.092 0 0.008" size="0.008 0.074 0.052" material="drawer"/>
       <geom name="drawer_bottom" type="box" pos="0 0 -0.052" size="0.1 0.09 0.008" material="drawer"/>

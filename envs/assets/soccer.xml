@@ -9,7 +9,6 @@
   <asset>
     <material name="table" rgba="0.62 0.47 0.33 1"/>
     <material name="ball" rgba="0.95 0.95 0.95 1"/>
-    <material name="patch" rgba="0.08 0.08 0.08 1"/>
     <material name="frame" rgba="0.92 0.92 0.92 1"/>
     <material name="net" rgba="0.25 0.42 0.8 1"/>
   </asset>
@@ -19,12 +18,6 @@
     <body name="soccer_ball" pos="0 0.6 0.026">
       <joint name="ball" type="free" damping="1e-4"/>
       <geom name="ball" type="sphere" size="0.026" mass="0.04" material="ball"/>
-      <geom name="patch_px" type="sphere" pos="0.02 0 0" size="0.009" mass="0" material="patch"/>
-      <geom name="patch_nx" type="sphere" pos="-0.02 0 0" size="0.009" mass="0" material="patch"/>
-      <geom name="patch_py" type="sphere" pos="0 0.02 0" size="0.009" mass="0" material="patch"/>
-      <geom name="patch_ny" type="sphere" pos="0 -0.02 0" size="0.009" mass="0" material="patch"/>
-      <geom name="patch_pz" type="sphere" pos="0 0 0.02" size="0.009" mass="0" material="patch"/>
-      <geom name="patch_nz" type="sphere" pos="0 0 -0.02" size="0.009" mass="0" material="patch"/>
     </body>
     <body name="goal_whole" mocap="true" pos="0 0.9 0">
       <geom name="goal_back" type="box" pos="0 0.05 0.04" size="0.105 0.005 0.04" material="net"/>

@@ -17,7 +17,7 @@ NO_KEY_HELP = "name of the environment variable holding the API key ('' for none
 
 
 def _usage_error(message: str) -> Exception:
-    from rlvlmf_jax.cli import UsageError
+    from rlvlmf_jax.errors import UsageError
 
     return UsageError(message)
 
