@@ -61,7 +61,8 @@ def test_bt_loss_matches_numpy(segments):
 
 def test_bt_gradient_matches_analytic_and_finite_differences(segments):
     r0, r1, label, mask = segments
-    grad_fn = jax.grad(lambda a, b: bradley_terry_loss(a, b, label, mask)[0], argnums=(0, 1))
+    grad_fn = jax.jit(jax.grad(lambda a, b: bradley_terry_loss(a, b, label, mask)[0],
+                               argnums=(0, 1)))
     g0, g1 = grad_fn(jnp.asarray(r0), jnp.asarray(r1))
     a0, a1 = np_bt_grad(r0, r1, label, mask)
     np.testing.assert_allclose(np.asarray(g0), a0, atol=1e-6)
@@ -99,7 +100,7 @@ def _tiny_net_loss(images):
     def loss(p, f0, f1, label, mask):
         return bradley_terry_loss(net.apply({"params": p}, f0), net.apply({"params": p}, f1),
                                   label, mask)[0]
-    return params, loss
+    return params, jax.jit(loss)
 
 
 def test_no_preference_labels_carry_no_gradient():
@@ -107,7 +108,7 @@ def test_no_preference_labels_carry_no_gradient():
     f0 = jnp.asarray(rng.integers(0, 256, (6, 1, 48, 48, 3), np.uint8))
     f1 = jnp.asarray(rng.integers(0, 256, (6, 1, 48, 48, 3), np.uint8))
     params, loss = _tiny_net_loss(f0[:, 0])
-    grad = jax.grad(loss)
+    grad = jax.jit(jax.grad(loss))
     # only -1 labels (and a padded row): the gradient is exactly zero, loss 0
     label = jnp.full((6,), NO_PREFERENCE)
     mask = jnp.ones(6, bool).at[0].set(False)
@@ -132,9 +133,9 @@ def test_equal_label_is_minimised_at_one_half():
     r1 = diffs[:, None]
     label, mask = jnp.full((9,), EQUAL), jnp.ones(9, bool)
     per_pair = jax.vmap(lambda a, b: bradley_terry_loss(a[None], b[None], label[:1], mask[:1])[0])
-    values = np.asarray(per_pair(r0, r1))
+    values = np.asarray(jax.jit(per_pair)(r0, r1))
     assert np.argmin(values) == 4 and np.allclose(values[4], np.log(2.0), rtol=1e-6)
-    g = jax.grad(lambda b: bradley_terry_loss(r0, b, label, mask)[0])(r1)
+    g = jax.jit(jax.grad(lambda b: bradley_terry_loss(r0, b, label, mask)[0]))(r1)
     p1 = 1.0 / (1.0 + np.exp(-np.asarray(diffs)))
     np.testing.assert_allclose(np.asarray(g)[:, 0], (p1 - 0.5) / 9, atol=1e-7)
 
