@@ -100,6 +100,10 @@ class SawyerTask(Task):
         return np.asarray(self.hand_init) - np.array([0.0, 0.0, TCP_BELOW_HAND])
 
     # ---------------------------------------------------------------- brax interface
+    @property
+    def action_size(self) -> int:
+        return 4  # [dx, dy, dz, grip]: three drive the mocap, one both claw motors
+
     def _reset_data(self, rng: jax.Array) -> mjx.Data:
         data = mjx.make_data(self.mjx_model)
         hand = jnp.asarray(self.hand_init, dtype=data.qpos.dtype)

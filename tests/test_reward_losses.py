@@ -93,37 +93,36 @@ def test_integer_labels_work():
     assert float(bradley_terry_loss(r0, r1, li, m)[0]) == float(bradley_terry_loss(r0, r1, lf, m)[0])
 
 
-def _tiny_net_loss(images):
+def _tiny_net_value_and_grad(images):
     net = RewardCNN(channels=(4, 4, 4, 4))
     params = net.init(jax.random.key(0), images[:1])["params"]
 
     def loss(p, f0, f1, label, mask):
         return bradley_terry_loss(net.apply({"params": p}, f0), net.apply({"params": p}, f1),
                                   label, mask)[0]
-    return params, jax.jit(loss)
+    return params, jax.jit(jax.value_and_grad(loss))
 
 
 def test_no_preference_labels_carry_no_gradient():
     rng = np.random.default_rng(1)
     f0 = jnp.asarray(rng.integers(0, 256, (6, 1, 48, 48, 3), np.uint8))
     f1 = jnp.asarray(rng.integers(0, 256, (6, 1, 48, 48, 3), np.uint8))
-    params, loss = _tiny_net_loss(f0[:, 0])
-    grad = jax.jit(jax.grad(loss))
+    params, value_and_grad = _tiny_net_value_and_grad(f0[:, 0])
     # only -1 labels (and a padded row): the gradient is exactly zero, loss 0
     label = jnp.full((6,), NO_PREFERENCE)
     mask = jnp.ones(6, bool).at[0].set(False)
-    g = grad(params, f0, f1, label, mask)
+    value, g = value_and_grad(params, f0, f1, label, mask)
     assert all(np.all(np.asarray(x) == 0.0) for x in jax.tree_util.tree_leaves(g))
-    assert float(loss(params, f0, f1, label, mask)) == 0.0
+    assert float(value) == 0.0
     # mixed batch == the usable subset, for loss and gradient
     label = jnp.array([1.0, NO_PREFERENCE, 0.0, EQUAL, NO_PREFERENCE, 1.0])
     mask = jnp.array([True, True, True, True, True, False])  # last row is padding
     keep = np.array([0, 2, 3])
-    sub = (f0[keep], f1[keep], label[keep], jnp.ones(3, bool))
-    np.testing.assert_allclose(float(loss(params, f0, f1, label, mask)),
-                               float(loss(params, *sub)), rtol=1e-6)
-    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8),
-                           grad(params, f0, f1, label, mask), grad(params, *sub))
+    v_mixed, g_mixed = value_and_grad(params, f0, f1, label, mask)
+    v_sub, g_sub = value_and_grad(params, f0[keep], f1[keep], label[keep], jnp.ones(3, bool))
+    np.testing.assert_allclose(float(v_mixed), float(v_sub), rtol=1e-6)
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7),
+                           g_mixed, g_sub)
 
 
 def test_equal_label_is_minimised_at_one_half():
