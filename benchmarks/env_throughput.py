@@ -25,8 +25,8 @@ import numpy as np
 from rlvlmf_jax import envs
 from rlvlmf_jax.run import rollouts
 
-FULL = dict(step_batches=(1, 64, 256, 1024, 4096, 8192), render_batches=(1, 64, 256, 1024, 4096, 8192),
-            sizes=(64, 96, 128, 224), steps=200, max_rays=4096 * 128 * 128)
+FULL = dict(step_batches=(1, 64, 256, 1024, 4096, 8192), render_batches=(1, 256, 1024, 4096, 8192),
+            sizes=(64, 128, 224), steps=200, max_rays=4096 * 128 * 128)
 QUICK = dict(step_batches=(1, 16, 64), render_batches=(1, 16), sizes=(64,), steps=50, max_rays=16 * 64 * 64)
 
 
@@ -79,14 +79,29 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=None, help="write results as JSON here")
     p.add_argument("--skip-render", action="store_true")
+    p.add_argument("--step-batches", type=int, nargs="+", help="override the state-only batch sizes")
+    p.add_argument("--render-batches", type=int, nargs="+", help="override the render batch sizes")
+    p.add_argument("--sizes", type=int, nargs="+", help="override the image sides")
     args = p.parse_args(argv)
-    grid = QUICK if args.quick else FULL
+    grid = dict(QUICK if args.quick else FULL)
+    for name in ("step_batches", "render_batches", "sizes"):
+        if getattr(args, name):
+            grid[name] = tuple(getattr(args, name))
     task = envs.make(args.task)
     results = []
+    report = {"benchmark": "env_throughput", "task": args.task, "device": device_name(),
+              "python": platform.python_version(), "results": results}
+
+    def save():  # after every figure, so a run stopped by a time limit keeps what it got
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(report, f, indent=1)
+
     for batch in grid["step_batches"]:
         results.append(bench_steps(task, batch, grid["steps"], args.repeats))
         print(f"state  batch {batch:5d}: {results[-1]['steps_per_s']:14,.0f} steps/s  "
               f"(compile {results[-1]['compile_s']:.1f} s)", flush=True)
+        save()
     for size in () if args.skip_render else grid["sizes"]:
         for batch in grid["render_batches"]:
             if batch * size * size > grid["max_rays"]:
@@ -96,11 +111,7 @@ def main(argv=None) -> int:
                 results.append(r)
                 print(f"render batch {batch:5d} {size}x{size} shadows={shadows!s:5}: "
                       f"{r['frames_per_s']:12,.0f} frames/s (compile {r['compile_s']:.1f} s)", flush=True)
-    report = {"benchmark": "env_throughput", "task": args.task, "device": device_name(),
-              "python": platform.python_version(), "results": results}
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(report, f, indent=1)
+                save()
     print(json.dumps({"device": report["device"]}))
     return 0
 

@@ -94,7 +94,7 @@ class ClothFold(ParticleTask):
         self.iterations, self.friction = int(iterations), float(friction)
         self.lift, self.substeps, self.sub_dt = float(lift), int(substeps), float(dt)
         self.self_collision, self.randomize = bool(self_collision), bool(randomize)
-        self.edges = pbd.grid_edges(self.n, self.spacing, tuple(stiffness), self.iterations)
+        self.passes = pbd.grid_passes(self.n, self.spacing, tuple(stiffness), self.iterations)
         r, c = np.divmod(np.arange(self.n * self.n), self.n)
         self._rc = np.stack([r, c], -1).astype(np.int32)
         moved = (r + c) < self.n - 1
@@ -163,10 +163,11 @@ class ClothFold(ParticleTask):
         if self.self_collision:
             cand = pbd.hash_neighbors(p, self.thickness, per_cell=3, table=2 * self.n * self.n)
 
+        wg = w.reshape(self.n, self.n)
+
         def sweep(_, p):
-            p = pbd.project_edges(p, w, self.edges)
-            p = p.at[:, 2].set(jnp.maximum(p[:, 2], floor))
-            return p
+            g = pbd.project_grid(p.reshape(self.n, self.n, 3), wg, self.passes).reshape(-1, 3)
+            return g.at[:, 2].set(jnp.maximum(g[:, 2], floor))
 
         p = jax.lax.fori_loop(0, self.iterations, sweep, p)
         if self.self_collision:

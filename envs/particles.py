@@ -36,71 +36,76 @@ GRAVITY = jnp.array([0.0, 0.0, -9.81])
 
 
 # ============================================================================ cloth
-class Edges(NamedTuple):
-    """Distance constraints grouped by colour (no particle twice within a colour)."""
+class GridPass(NamedTuple):
+    """One colour of one constraint family of a particle grid: the edges from ``(r, c)``
+    to ``(r + dr, c + dc)`` whose ``mask`` is set (no particle appears twice)."""
 
-    a: tuple[np.ndarray, ...]  # per colour: [E_c] first particle
-    b: tuple[np.ndarray, ...]  # per colour: [E_c] second particle
-    rest: tuple[np.ndarray, ...]  # per colour: [E_c] rest length
-    k: tuple[np.ndarray, ...]  # per colour: [E_c] per-iteration stiffness in (0, 1]
+    dr: int
+    dc: int
+    rest: float  # rest length
+    k: float  # per-iteration stiffness in (0, 1]
+    mask: np.ndarray  # [n - dr, n - |dc|] bool: this colour's edges
 
 
-def grid_edges(n: int, spacing: float, stiffness: tuple[float, float, float], iterations: int) -> Edges:
-    """Stretch, shear and bending constraints of an ``n x n`` grid, coloured.
+def grid_passes(n: int, spacing: float, stiffness: tuple[float, float, float], iterations: int):
+    """Stretch, shear and bending constraints of an ``n x n`` grid as 12 coloured passes.
 
-    Particle ``(r, c)`` is index ``r * n + c``. ``stiffness`` is (stretch, shear, bend)
-    in [0, 1] for the whole solve; it is spread over ``iterations`` here.
+    Families (FleX's spring grid): stretch (0, 1), (1, 0); shear (1, 1), (1, -1);
+    bending (0, 2), (2, 0). Each is split in two colours along its offset (edges
+    starting at an even / odd step), so a pass moves every particle at most once and
+    the sweep is Gauss-Seidel between passes. ``stiffness`` = (stretch, shear, bend)
+    for the whole solve; it is spread over ``iterations`` (Mueller 2007, sec. 3.3).
     """
-    idx = np.arange(n * n).reshape(n, n)
-    groups = [  # (offset row, offset col, rest length in spacings, stiffness)
-        (0, 1, 1.0, stiffness[0]), (1, 0, 1.0, stiffness[0]),
-        (1, 1, np.sqrt(2.0), stiffness[1]), (1, -1, np.sqrt(2.0), stiffness[1]),
-        (0, 2, 2.0, stiffness[2]), (2, 0, 2.0, stiffness[2]),
-    ]
-    a, b, rest, k = [], [], [], []
-    for dr, dc, length, kk in groups:
-        r0, r1 = 0, n - dr
-        c0, c1 = max(0, -dc), min(n, n - dc)
-        ia = idx[r0:r1, c0:c1].ravel()
-        ib = idx[r0 + dr : r1 + dr, c0 + dc : c1 + dc].ravel()
-        a.append(ia), b.append(ib)
-        rest.append(np.full(ia.shape, length * spacing))
-        k.append(np.full(ia.shape, 1.0 - (1.0 - kk) ** (1.0 / iterations)))
-    return edge_colors(*(np.concatenate(v) for v in (a, b, rest, k)), n_particles=n * n)
+    fams = [(0, 1, 1.0, stiffness[0]), (1, 0, 1.0, stiffness[0]),
+            (1, 1, np.sqrt(2.0), stiffness[1]), (1, -1, np.sqrt(2.0), stiffness[1]),
+            (0, 2, 2.0, stiffness[2]), (2, 0, 2.0, stiffness[2])]
+    out = []
+    for dr, dc, length, kk in fams:
+        r, c = np.meshgrid(np.arange(n - dr), np.arange(n - abs(dc)), indexing="ij")
+        step = (r // dr) if dr else (c // abs(dc))
+        k_it = 1.0 - (1.0 - kk) ** (1.0 / iterations)
+        for colour in (0, 1):
+            out.append(GridPass(dr, dc, float(length * spacing), float(k_it), step % 2 == colour))
+    return tuple(out)
 
 
-def edge_colors(a, b, rest, k, n_particles: int) -> Edges:
-    """Greedy edge colouring: each edge takes the first colour neither end has yet."""
-    used = [set() for _ in range(n_particles)]
-    color = np.zeros(len(a), np.int64)
-    for e, (i, j) in enumerate(zip(a, b)):
-        c = 0
-        while c in used[i] or c in used[j]:
-            c += 1
-        color[e] = c
-        used[i].add(c), used[j].add(c)
-    sel = [np.nonzero(color == c)[0] for c in range(color.max() + 1)]
-    f32 = lambda v: v.astype(np.float32)  # noqa: E731
-    return Edges(
-        tuple(a[s].astype(np.int32) for s in sel), tuple(b[s].astype(np.int32) for s in sel),
-        tuple(f32(rest[s]) for s in sel), tuple(f32(k[s]) for s in sel),
-    )
+def _slices(n: int, dr: int, dc: int):
+    """Row/column slices of the edges' first and second particles, and their pads."""
+    ca = slice(max(0, -dc), n - max(0, dc))
+    cb = slice(max(0, dc), n + min(0, dc))
+    pad_a = ((0, dr), (ca.start, n - ca.stop), (0, 0))
+    pad_b = ((dr, 0), (cb.start, n - cb.stop), (0, 0))
+    return (slice(0, n - dr), ca), (slice(dr, n), cb), pad_a, pad_b
 
 
-def project_edges(x: jax.Array, w: jax.Array, edges: Edges) -> jax.Array:
-    """One Gauss-Seidel sweep over all distance constraints (Mueller 2007, eq. 10-11).
+def project_grid(x: jax.Array, w: jax.Array, passes) -> jax.Array:
+    """One Gauss-Seidel sweep over a grid's distance constraints (Mueller 2007, eq. 10-11).
 
-    ``x`` [N, 3] predicted positions, ``w`` [N] inverse masses (0 = pinned).
+    ``x`` [n, n, 3] predicted positions, ``w`` [n, n] inverse masses (0 = pinned).
+    Every pass is dense slices and pads of the grid (no gather, no scatter), so it
+    fuses into a few elementwise kernels on any backend.
     """
-    for ia, ib, rest, k in zip(*edges):
-        xa, xb = x[ia], x[ib]
-        wa, wb = w[ia], w[ib]
+    n = x.shape[0]
+    for ps in passes:
+        sa, sb, pad_a, pad_b = _slices(n, ps.dr, ps.dc)
+        xa, xb, wa, wb = x[sa], x[sb], w[sa][..., None], w[sb][..., None]
         d = xb - xa
-        length = jnp.sqrt(jnp.sum(d * d, -1) + 1e-12)
-        s = k * (length - rest) / (length * jnp.maximum(wa + wb, 1e-9))
-        corr = s[:, None] * d
-        x = x.at[ia].add(wa[:, None] * corr).at[ib].add(-wb[:, None] * corr)
+        length = jnp.sqrt(jnp.sum(d * d, -1, keepdims=True) + 1e-12)
+        s = ps.k * (length - ps.rest) / (length * jnp.maximum(wa + wb, 1e-9))
+        corr = jnp.where(jnp.asarray(ps.mask)[..., None], s * d, 0.0)
+        x = x + jnp.pad(wa * corr, pad_a) + jnp.pad(-wb * corr, pad_b)
     return x
+
+
+def grid_strain(x: jax.Array, passes) -> jax.Array:
+    """Largest relative stretch |l / rest - 1| over the stretch constraints (diagnostic)."""
+    n = x.shape[0]
+    worst = jnp.zeros(())
+    for ps in passes[:4]:  # the two stretch families, both colours
+        sa, sb, _, _ = _slices(n, ps.dr, ps.dc)
+        length = jnp.linalg.norm(x[sb] - x[sa], axis=-1)
+        worst = jnp.maximum(worst, jnp.max(jnp.abs(length / ps.rest - 1.0)))
+    return worst
 
 
 def hash_neighbors(x: jax.Array, cell: float, per_cell: int, table: int) -> jax.Array:

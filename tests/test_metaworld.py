@@ -42,8 +42,8 @@ def runner(name: str):
         action = jnp.where(expert[:, None], a_expert, a_random)
         state = jax.vmap(task.step)(state, action)
         d = state.pipeline_state
-        out = (d.qpos, d.mocap_pos, state.info["progress"], state.info["success"],
-               jnp.isfinite(state.obs).all(-1) & jnp.isfinite(d.qvel).all(-1))
+        out = (state.obs, d.qpos, d.mocap_pos, state.info["progress"], state.info["success"],
+               jnp.isfinite(d.qvel).all(-1))
         return state, out
 
     @jax.jit
@@ -51,8 +51,7 @@ def runner(name: str):
         k_reset, k_steps = jax.random.split(key)
         first = jax.vmap(task.reset)(jax.random.split(k_reset, 2 * HALF))
         last, traj = jax.lax.scan(body, first, jax.random.split(k_steps, STEPS))
-        second_obs = jax.vmap(task.step)(first, jnp.zeros((2 * HALF, 4))).obs
-        return first, last, traj, second_obs
+        return first, last, traj
 
     return task, rollout
 
@@ -60,10 +59,11 @@ def runner(name: str):
 @functools.cache
 def play(name: str, seed: int):
     task, rollout = runner(name)
-    first, last, traj, second_obs = jax.device_get(rollout(jax.random.key(seed)))
-    qpos, mocap, progress, success, finite = traj
-    return dict(first=first, last=last, qpos=qpos, mocap=mocap, progress=progress,
-                success=success, finite=finite, second_obs=second_obs)
+    first, last, traj = jax.device_get(rollout(jax.random.key(seed)))
+    obs, qpos, mocap, progress, success, finite = traj
+    obs = np.concatenate([first.obs[None], obs])  # [STEPS + 1, 2 * HALF, 39]
+    return dict(first=first, last=last, obs=obs, qpos=qpos, mocap=mocap,
+                progress=progress, success=success, finite=finite & np.isfinite(obs[1:]).all(-1))
 
 
 def independent(task, qpos: np.ndarray, mocap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -128,24 +128,25 @@ def test_rollouts_finite_and_frame_stacked(name):
     r = play(name, 0)
     assert r["finite"].all(), "NaN/inf in obs or qvel"
     assert np.isfinite(r["qpos"]).all()
-    first, second = np.asarray(r["first"].obs), np.asarray(r["second_obs"])
-    np.testing.assert_array_equal(second[:, 18:36], first[:, 0:18])  # previous frame
-    np.testing.assert_array_equal(second[:, 36:], first[:, 36:])  # goal
-    assert not np.array_equal(np.asarray(r["last"].obs)[:, 4:7], first[:, 4:7])
+    obs = r["obs"]
+    np.testing.assert_array_equal(obs[1:, :, 18:36], obs[:-1, :, 0:18])  # previous frame
+    np.testing.assert_array_equal(obs[1:, :, 36:], obs[:-1, :, 36:])  # the goal stays
+    assert (np.abs(obs[-1, :HALF, 4:7] - obs[0, :HALF, 4:7]).max(-1) > 1e-2).all()
     assert (np.asarray(r["last"].info["steps"]) == STEPS).all()
     assert (np.asarray(r["last"].info["truncation"]) == 1).all()
 
 
-def _rates(r) -> tuple[float, float]:
-    final = r["success"][-1]
-    return float(final[:HALF].mean()), float(final[HALF:].mean())
+def _solved(r) -> tuple[int, int]:
+    """Episodes solved (success at any step) by the expert and by random actions."""
+    final = r["success"][-1] > 0
+    return int(final[:HALF].sum()), int(final[HALF:].sum())
 
 
 @pytest.mark.parametrize("name", TASKS)
 def test_expert_solves_random_does_not(name):
-    expert, random = _rates(play(name, 0))
-    assert expert >= 0.95, f"expert solved {expert:.0%}"
-    assert random <= 0.05, f"random actions solved {random:.0%}"
+    expert, random = _solved(play(name, 0))
+    assert expert >= 0.95 * HALF, f"expert solved {expert} of {HALF}"
+    assert random <= 0.05 * HALF, f"random actions solved {random} of {HALF}"
 
 
 @pytest.mark.parametrize("name", TASKS)
@@ -164,8 +165,8 @@ def test_ground_truth_matches_c_mujoco(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", TASKS)
 def test_expert_and_random_over_100_episodes(name):
-    runs = [play(name, seed) for seed in range(5)]
-    expert, random = np.mean([_rates(r) for r in runs], axis=0)
+    runs = [play(name, seed) for seed in range(5)]  # seed 0 is the default run's
+    expert, random = np.sum([_solved(r) for r in runs], axis=0)
     assert all(r["finite"].all() for r in runs)
-    assert expert >= 0.95, f"expert solved {expert:.0%} of 100"
-    assert random <= 0.05, f"random actions solved {random:.0%} of 100"
+    assert expert >= 95, f"expert solved {expert} of 100"
+    assert random <= 5, f"random actions solved {random} of 100"

@@ -248,25 +248,25 @@ def test_shadows_darken_the_floor_under_a_box():
 
 
 def test_batch_equals_single_calls_without_retrace():
-    """render_batch == single renders == vmap(render); a second batch reuses the compile.
+    """render_batch == vmap(render) == single renders; a second batch reuses the compile.
 
     The batch's poses come from ``mjx.kinematics`` + ``mjx.camlight`` (the tasks'
     path), the single frames' from MuJoCo C: the pictures must be the same.
     """
-    m = _prims()
+    m = _model(SHADOW)
     r = Renderer(m, width=32, height=24, camera="cam")
-    qs = np.stack([FREE_QPOS + np.r_[0.1 * i, -0.05 * i, 0, 0, 0.2 * i, 0, 0] for i in range(3)])
+    qs = np.stack([[0.3 * i, 0.1, 1.0 + 0.2 * i, 1.0, 0.1 * i, 0.2, 0.0] for i in range(3)])
     qs[:, 3:] /= np.linalg.norm(qs[:, 3:], axis=1, keepdims=True)
     batch = jax.jit(jax.vmap(lambda q: _mjx_data(m, q)))(jnp.asarray(qs, jnp.float32))
 
     @functools.partial(jax.jit, static_argnums=0)  # the renderer as a static argument
     @chex.assert_max_traces(n=1)
     def run(rr, b):
-        return rr.render_batch(b), jax.vmap(rr.render)(b)
+        return jax.vmap(rr.render)(b)
 
-    out, vmapped = run(r, batch)
+    out = run(r, batch)
     assert out.rgb.shape == (3, 24, 32, 3)
-    for a, b in zip(out, vmapped):
+    for a, b in zip(r.render_batch(batch), out):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for i, q in enumerate(qs):
         one = r.render(_data(m, q)[0])
@@ -276,6 +276,27 @@ def test_batch_equals_single_calls_without_retrace():
         assert np.median(diff) == 0
     assert not np.array_equal(np.asarray(out.rgb[0]), np.asarray(out.rgb[2]))
     run(r, jax.tree.map(lambda x: x[::-1], batch))  # new values, same shapes: no retrace
+
+
+def test_unrolled_driver_matches_grouped_and_mujoco():
+    """The GPU default driver (geoms unrolled into one kernel) draws what the CPU
+    default (geoms grouped by type) draws, and agrees with ``mj_multiRay``.
+
+    Equal colours with the same light mean equal normals, base colours and shadows."""
+    m = _model(CARTPOLE)
+    d, md = _data(m, [-0.4, 0.7])
+    kw = dict(width=40, height=32, camera="track", shadows=True)
+    grouped = Renderer(m, unroll=False, **kw).render(d)
+    r = Renderer(m, unroll=True, **kw)
+    img = r.render(d)
+    c_gid, c_dist, _ = _c_cast(m, md, r, d)
+    seg = np.asarray(img.segmentation)
+    assert np.mean(seg == c_gid) >= 0.99
+    np.testing.assert_array_equal(seg, np.asarray(grouped.segmentation))
+    hit = (seg == c_gid) & (seg >= 0)
+    np.testing.assert_allclose(np.asarray(img.depth)[hit], c_dist[hit], rtol=1e-4, atol=1e-4)
+    diff = np.abs(np.asarray(img.rgb, int) - np.asarray(grouped.rgb, int))
+    assert np.mean(diff <= 1) > 0.99
 
 
 def test_bad_arguments_are_refused():

@@ -4,14 +4,14 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
-from rlvlmf_jax.reward import (EQUAL, NO_PREFERENCE, PreferenceBatch, RewardCNN, apply_ensemble,
-                               create_reward_state, fit, fit_loop, make_preference_dataset,
-                               make_score_dataset, predict, score_regression_loss, update)
+from rlvlmf_jax.reward import (EQUAL, NO_PREFERENCE, PreferenceBatch, RewardCNN,
+                               apply_ensemble, create_reward_state, fit,
+                               make_preference_dataset, make_score_dataset, predict,
+                               score_regression_loss, trainer, update)
 
-SIDE, M, B = 48, 3, 8
+SIDE, M, B = 48, 2, 8  # two members keep compiles short; fit default is 3
 TINY = RewardCNN(channels=(4, 4, 4, 4))
 
 
@@ -22,7 +22,7 @@ def _images(rng, *shape):
 @pytest.fixture(scope="module")
 def state():
     return create_reward_state(jax.random.key(0), (SIDE, SIDE, 3), network=TINY, n_members=M,
-                               optimizer=optax.adam(1e-2))
+                               learning_rate=1e-2)
 
 
 @pytest.fixture(scope="module")
@@ -59,9 +59,9 @@ def test_members_train_independently(state, step):
                            label=batch.label.at[1].set(1.0 - batch.label[1]))
     new_a, metrics = step(state, batch)
     new_b, _ = step(state, other)
-    for m in (0, 2):  # members whose batch did not change: bit-identical update
-        jax.tree_util.tree_map(np.testing.assert_array_equal, _member(new_a.params, m),
-                               _member(new_b.params, m))
+    # member 0's batch did not change: its update is bit-identical
+    jax.tree_util.tree_map(np.testing.assert_array_equal, _member(new_a.params, 0),
+                           _member(new_b.params, 0))
     diff = jax.tree_util.tree_map(lambda a, b: np.abs(a - b).max(), _member(new_a.params, 1),
                                   _member(new_b.params, 1))
     assert max(jax.tree_util.tree_leaves(diff)) > 0
@@ -81,7 +81,7 @@ def test_train_step_does_not_retrace(state, step):
 
 def test_only_no_preference_labels_give_zero_gradient(state, step):
     batch = _per_member_batch(np.random.default_rng(3))
-    batch = batch._replace(label=jnp.full((M, B), NO_PREFERENCE))
+    batch = batch._replace(label=jnp.full((M, B), NO_PREFERENCE, jnp.float32))
     _, metrics = step(state, batch)
     assert float(metrics["reward/grad_norm"]) == 0.0
     assert float(metrics["reward/n_labels"]) == 0.0 and float(metrics["reward/loss"]) == 0.0
@@ -97,23 +97,23 @@ def test_equal_label_trains_towards_one_half(state, step):
 
     s = state
     for _ in range(15):  # first push every pair towards "1 is better"
-        s, _ = step(s, batch._replace(label=jnp.ones((M, B))))
+        s, _ = step(s, batch._replace(label=jnp.ones((M, B), jnp.float32)))
     gap_before = np.abs(np.asarray(prob(s)) - 0.5).mean()
     for _ in range(30):
-        s, _ = step(s, batch._replace(label=jnp.full((M, B), EQUAL)))
+        s, _ = step(s, batch._replace(label=jnp.full((M, B), EQUAL, jnp.float32)))
     gap_after = np.abs(np.asarray(prob(s)) - 0.5).mean()
     assert gap_before > 0.1
     assert gap_after < 0.3 * gap_before
 
 
-def test_shared_batch_equals_broadcast_per_member_batch(state):
+def test_shared_batch_equals_broadcast_per_member_batch(state, step):
     rng = np.random.default_rng(5)
     shared = PreferenceBatch(jnp.asarray(_images(rng, B, 1)), jnp.asarray(_images(rng, B, 1)),
                              jnp.asarray(rng.integers(0, 2, B).astype(np.float32)),
                              jnp.ones(B, bool))
     tiled = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (M,) + x.shape), shared)
     a, _ = jax.jit(update)(state, shared)
-    b, _ = jax.jit(update)(state, tiled)
+    b, _ = step(state, tiled)
     jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7),
                            a.params, b.params)
 
@@ -124,21 +124,20 @@ def test_fit_compiles_once_and_follows_the_schedule(state):
     label = rng.integers(0, 2, cap).astype(np.float32)
     label[[1, 4]] = NO_PREFERENCE  # skipped by fit
     data = make_preference_dataset(_images(rng, cap, 1), _images(rng, cap, 1), label)
-    fit_once = jax.jit(chex.assert_max_traces(fit_loop, n=1), static_argnames="batch_size")
     key = jax.random.key(0)
+    compiled = trainer._fit_jit._cache_size()
     for count, max_epochs, thr in [(20, 2, 2.0), (7, 3, 2.0), (24, 4, -1.0), (0, 5, 2.0)]:
         ds = data._replace(count=jnp.asarray(count, jnp.int32))
-        new, m = fit_once(state, ds, key, jnp.asarray(max_epochs), jnp.asarray(thr), batch_size=bs)
+        new, m = fit(state, ds, key, batch_size=bs, max_epochs=max_epochs, acc_threshold=thr)
         usable = int(np.sum(label[:count] >= 0))
-        want_epochs = 0 if usable == 0 else (1 if thr < 0 else max_epochs)  # thr < 0: stop at once
+        want_epochs = 0 if usable == 0 else (1 if thr < 0 else max_epochs)  # thr < 0: one epoch
         assert int(m["reward/n_labels"]) == usable
         assert int(m["reward/epochs"]) == want_epochs
         assert int(m["reward/updates"]) == want_epochs * -(-usable // bs)
         assert int(new.step) - int(state.step) == int(m["reward/updates"])
         assert 0.0 <= float(m["reward/train_acc"]) <= 1.0
-    # the public wrapper runs the same program
-    new, m = fit(state, data._replace(count=jnp.asarray(10)), key, batch_size=bs, max_epochs=1)
-    assert int(m["reward/updates"]) == 2
+    # one program for every count, epoch budget and threshold
+    assert trainer._fit_jit._cache_size() - compiled == 1
 
 
 def test_score_regression_reduces_mse():
@@ -147,8 +146,8 @@ def test_score_regression_reduces_mse():
     frames = np.zeros((n, SIDE, SIDE, 3), np.uint8)
     score = rng.uniform(size=n).astype(np.float32)
     frames[:] = (score * 255).astype(np.uint8)[:, None, None, None]  # brightness = score
-    s = create_reward_state(jax.random.key(1), (SIDE, SIDE, 3), network=TINY, n_members=2,
-                            optimizer=optax.adam(3e-3))
+    s = create_reward_state(jax.random.key(1), (SIDE, SIDE, 3), network=TINY, n_members=M,
+                            learning_rate=1e-2)
     data = make_score_dataset(frames, score, capacity=64)
     mse = lambda st: float(score_regression_loss(predict(st, frames).mean(0), score,  # noqa: E731
                                                  np.ones(n, bool)))

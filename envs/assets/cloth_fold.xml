@@ -22,5 +22,10 @@
     <body name="picker" mocap="true" pos="0 0 0.05">
       <geom name="picker" type="sphere" size="0.012" group="2" material="picker"/>
     </body>
+    <!-- MJX's kinematics refuses a model with no degree of freedom: one idle slider. -->
+    <body name="anchor">
+      <joint name="anchor" type="slide" axis="1 0 0"/>
+      <inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/>
+    </body>
   </worldbody>
 </mujoco>

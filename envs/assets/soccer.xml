@@ -3,6 +3,9 @@
      model (the goal pose then travels in mjx.Data and in every stored FrameState).
      The goal mouth faces the robot (-y), 0.2 wide, its centre 0.1 behind the goal line,
      as MetaWorld's reward assumes. The table top is one plane (the table and its surround).
+     The ball's joint damping (3e-4) stands in for rolling resistance: a ball rolling on
+     a plane without it never stops, and a flick from random actions would roll it home
+     (it stops within about 0.13 s here).
      Contacts: ball-table, ball-claws, ball-goal walls, nothing else. -->
 <mujoco model="soccer">
   <include file="sawyer_gripper.xml"/>
@@ -16,7 +19,7 @@
     <geom name="table" type="plane" size="0 0 1" material="table"/>
     <camera name="soccer" pos="0 0.3 0.5" xyaxes="1 0 0 0 0.7359 0.6771" fovy="45"/>
     <body name="soccer_ball" pos="0 0.6 0.026">
-      <joint name="ball" type="free" damping="1e-4"/>
+      <joint name="ball" type="free" damping="3e-4"/>
       <geom name="ball" type="sphere" size="0.026" mass="0.04" material="ball"/>
     </body>
     <body name="goal_whole" mocap="true" pos="0 0.9 0">

@@ -1,0 +1,228 @@
+"""Cloth Fold (diagonal), SoftGym's ClothFoldDiagonal as RL-VLM-F ran it, in JAX.
+
+A square cloth of ``n x n`` particles (40 x 40 as SoftGym) lies flat on a table; its
+top-left corner (grid index (0, 0); the camera looks from the front, so "top" is the
+far edge, +y) is already held by a picker. One action is one pick-and-place, as in the
+authors' env (``horizon = 1``): the 2-D action in [-1, 1] is the place location,
+scaled to ``PLACE_RANGE`` metres around the table centre. The primitive lifts the
+corner to ``lift`` m, carries it to the place location, lowers it, lets go and lets
+the cloth settle, all inside the step (``substeps`` PBD substeps).
+
+Cloth physics is ``envs/particles.py``: PBD stretch, shear and bending constraints,
+gravity, table contact with friction and self-collision through a spatial hash.
+
+* observation: picker xyz + the 8 x 8 subsampled particles (rows and columns at
+  ``round(linspace(0, n - 1, 8))``, so the four corners are included): 195-d.
+* GT progress (the issue's definition): for every particle ``(r, c)`` of the moved
+  half (``r + c < n - 1``), its distance to its mirror partner across the fold line
+  ``(n - 1 - c, n - 1 - r)``; the mean, normalised by its value for the flat cloth:
+  ``progress = 1 - mean / mean_flat`` (1 = perfect fold, 0 = untouched).
+* success: progress >= ``SUCCESS_PROGRESS`` after the step (the authors' threshold on
+  their normalised performance was 0.9; here the two layers lie a cloth thickness
+  apart, which alone costs about 0.05, so 0.85 is the same standard).
+* randomisation: the cloth's centre (+-3 cm) and orientation (+-15 degrees).
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from rlvlmf_jax.envs import particles as pbd
+from rlvlmf_jax.envs.particle_task import ParticleTask
+from rlvlmf_jax.render import particles as splat
+
+PLACE_RANGE = 0.35  # action [-1, 1]^2 -> place xy in [-0.35, 0.35]^2 m
+SUCCESS_PROGRESS = 0.85
+FRONT = (0.93, 0.72, 0.22)  # the cloth's top side
+BACK = (0.80, 0.30, 0.22)  # its underside, seen once folded over
+
+
+def default_config() -> dict[str, Any]:
+    """Constructor arguments of `ClothFold` and their defaults."""
+    return {
+        "n": 40, "size": 0.39, "stiffness": (1.0, 0.9, 0.3), "iterations": 8,
+        "friction": 0.6, "lift": 0.08, "substeps": 160, "dt": 0.01,
+        "self_collision": True, "randomize": True,
+    }
+
+
+@struct.dataclass
+class ClothPhysics:
+    """The simulation state; also what a frame keeps (velocities are small to store)."""
+
+    x: jax.Array  # [N, 3] particle positions
+    v: jax.Array  # [N, 3] particle velocities
+    picker: jax.Array  # [3] picker position
+
+
+@struct.dataclass
+class ClothFrame:
+    x: jax.Array  # [N, 3]
+    picker: jax.Array  # [3]
+
+
+class ClothFold(ParticleTask):
+    name = "cloth-fold"
+    goal = "to fold the cloth diagonally from top left corner to bottom right corner"
+    horizon = 1  # one pick-and-place, as the authors' ClothFoldDiagonal
+    camera = "topdown"
+    hidden_groups = (2,)  # the picker
+    image_size = 64
+    vlm_image_size = 300
+    success_rule = (
+        "1 - mean distance of the moved half's particles to their mirror partners across "
+        "the diagonal / its flat-cloth value >= 0.85"
+    )
+
+    def __init__(self, n: int = 40, size: float = 0.39, stiffness=(1.0, 0.9, 0.3), iterations: int = 8,
+                 friction: float = 0.6, lift: float = 0.08, substeps: int = 160, dt: float = 0.01,
+                 self_collision: bool = True, randomize: bool = True):
+        """``n`` particles a side over ``size`` m; ``stiffness`` (stretch, shear, bend) in
+        [0, 1]; ``iterations`` constraint sweeps a substep; ``friction`` with the table;
+        ``lift`` m is the carrying height; ``substeps`` of ``dt`` s make one action."""
+        xml = resources.files("rlvlmf_jax.envs").joinpath("assets/cloth_fold.xml").read_text()
+        super().__init__(xml, n_substeps=1)
+        self.n, self.size = int(n), float(size)
+        self.spacing = self.size / (self.n - 1)
+        self.thickness = self.spacing  # collision distance between layers and to the table
+        self.iterations, self.friction = int(iterations), float(friction)
+        self.lift, self.substeps, self.sub_dt = float(lift), int(substeps), float(dt)
+        self.self_collision, self.randomize = bool(self_collision), bool(randomize)
+        self.passes = pbd.grid_passes(self.n, self.spacing, tuple(stiffness), self.iterations)
+        r, c = np.divmod(np.arange(self.n * self.n), self.n)
+        self._rc = np.stack([r, c], -1).astype(np.int32)
+        moved = (r + c) < self.n - 1
+        self._half = np.nonzero(moved)[0]
+        self._mirror = ((self.n - 1 - c) * self.n + (self.n - 1 - r))[moved]
+        rest = self._rest_grid()
+        self._flat_dist = float(np.mean(np.linalg.norm(rest[self._half] - rest[self._mirror], axis=-1)))
+        sub = np.round(np.linspace(0, self.n - 1, 8)).astype(int)
+        self._obs_idx = (sub[:, None] * self.n + sub[None, :]).ravel()
+        self._corner, self._far_corner = 0, self.n * self.n - 1
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def dt(self) -> float:
+        return self.sub_dt * self.substeps
+
+    # ---------------------------------------------------------------- physics
+    def _rest_grid(self) -> np.ndarray:
+        """[N, 3] the flat cloth centred at the origin; row 0 at +y (far), column 0 at -x."""
+        r, c = self._rc[:, 0], self._rc[:, 1]
+        half = self.size / 2
+        return np.stack([c * self.spacing - half, half - r * self.spacing,
+                         np.full(r.shape, self.thickness / 2)], -1).astype(np.float32)
+
+    def _init_physics(self, rng: jax.Array) -> ClothPhysics:
+        x = jnp.asarray(self._rest_grid())
+        if self.randomize:
+            k_rot, k_off = jax.random.split(rng)
+            a = jax.random.uniform(k_rot, (), minval=-np.pi / 12, maxval=np.pi / 12)
+            off = jax.random.uniform(k_off, (2,), minval=-0.03, maxval=0.03)
+            rot = jnp.array([[jnp.cos(a), -jnp.sin(a)], [jnp.sin(a), jnp.cos(a)]])
+            x = x.at[:, :2].set(x[:, :2] @ rot.T + off)
+        return ClothPhysics(x=x, v=jnp.zeros_like(x), picker=x[self._corner])
+
+    def _picker_path(self, i: jax.Array, start: jax.Array, place: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Picker position and whether it still holds the corner at substep ``i``:
+        lift (15% of the substeps), carry (50%), lower (10%), then release and settle."""
+        t = i.astype(jnp.float32) / self.substeps
+        up = start.at[2].set(self.lift)
+        end = jnp.concatenate([place, jnp.array([self.thickness * 1.5])])
+        over = jnp.concatenate([place, jnp.array([self.lift])])
+        smooth = lambda s: s * s * (3 - 2 * s)  # noqa: E731
+        seg = lambda a, b, t0, t1: a + (b - a) * smooth(jnp.clip((t - t0) / (t1 - t0), 0, 1))  # noqa: E731
+        pos = jnp.where(t < 0.15, seg(start, up, 0.0, 0.15),
+                        jnp.where(t < 0.65, seg(up, over, 0.15, 0.65), seg(over, end, 0.65, 0.75)))
+        return pos, t < 0.75
+
+    def _substep(self, phys: ClothPhysics, picker: jax.Array, held: jax.Array) -> ClothPhysics:
+        """One PBD substep (Mueller 2007, Algorithm 1) with the corner pinned while held."""
+        dt = self.sub_dt
+        w = jnp.ones(self.n * self.n).at[self._corner].set(jnp.where(held, 0.0, 1.0))
+        v = phys.v + dt * pbd.GRAVITY
+        v = v * (1.0 - 0.01)  # a little air damping, so the cloth settles
+        p = phys.x + dt * v
+        p = jnp.where(held, p.at[self._corner].set(picker), p)
+        floor = self.thickness / 2
+        rc = jnp.asarray(self._rc)
+
+        def near_in_grid(i, j):
+            return jnp.all(jnp.abs(rc[i] - rc[j]) <= 1, -1)
+
+        cand = None
+        if self.self_collision:
+            cand = pbd.hash_neighbors(p, self.thickness, per_cell=3, table=2 * self.n * self.n)
+
+        wg = w.reshape(self.n, self.n)
+
+        def sweep(_, p):
+            g = pbd.project_grid(p.reshape(self.n, self.n, 3), wg, self.passes).reshape(-1, 3)
+            return g.at[:, 2].set(jnp.maximum(g[:, 2], floor))
+
+        p = jax.lax.fori_loop(0, self.iterations, sweep, p)
+        if self.self_collision:
+            p = pbd.self_collide(p, w, cand, near_in_grid, self.thickness)
+        p = pbd.table_contact(phys.x, p, floor, self.friction)
+        p = jnp.where(held, p.at[self._corner].set(picker), p)
+        return ClothPhysics(x=p, v=(p - phys.x) / dt, picker=picker)
+
+    def _advance(self, phys: ClothPhysics, action: jax.Array) -> ClothPhysics:
+        place = action * PLACE_RANGE
+        start = phys.x[self._corner]
+
+        def body(i, ph):
+            picker, held = self._picker_path(i, start, place)
+            return self._substep(ph, picker, held)
+
+        phys = jax.lax.fori_loop(0, self.substeps, body, phys.replace(picker=start))
+        return phys.replace(v=jnp.zeros_like(phys.v))
+
+    # ---------------------------------------------------------------- ground truth
+    def fold_distance(self, x: jax.Array) -> jax.Array:
+        """Mean distance of the moved half's particles to their mirror partners (m)."""
+        return jnp.mean(jnp.linalg.norm(x[self._half] - x[self._mirror], axis=-1))
+
+    def _progress_p(self, phys: ClothPhysics) -> jax.Array:
+        return 1.0 - self.fold_distance(phys.x) / self._flat_dist
+
+    def _success_p(self, phys: ClothPhysics) -> jax.Array:
+        return self._progress_p(phys) >= SUCCESS_PROGRESS
+
+    def _observe_p(self, phys: ClothPhysics) -> jax.Array:
+        return jnp.concatenate([phys.picker, phys.x[self._obs_idx].reshape(-1)])
+
+    # ---------------------------------------------------------------- images
+    def frame_state(self, state) -> ClothFrame:
+        ph = state.pipeline_state
+        return ClothFrame(x=ph.x, picker=ph.picker)
+
+    def _draw(self, renderer, frame: ClothFrame) -> jax.Array:
+        data = self.scene_data(frame.picker[None])
+        scene = renderer.render(data)
+        fovy = float(self.mj_model.cam_fovy[renderer.camera_id])
+        k = splat.footprint(renderer, fovy, 0.75 * self.spacing, min_distance=0.6)
+        grid = frame.x.reshape(self.n, self.n, 3)
+        normals = -splat.grid_normals(grid).reshape(-1, 3)  # +z for the flat cloth
+        layer = splat.splat(renderer, fovy, data, frame.x, 0.75 * self.spacing, FRONT, k,
+                            surface_normals=normals, back_color=BACK)
+        return splat.composite(scene.rgb, scene.depth, layer)
+
+
+def expert_policy(task: ClothFold, state, key: jax.Array | None = None) -> jax.Array:
+    """Scripted expert: place the held corner on the opposite (bottom-right) corner.
+
+    The observation's last subsampled particle is grid (n-1, n-1); its xy over
+    ``PLACE_RANGE`` is the action. ``key`` is unused (deterministic)."""
+    del key
+    far = state.obs[-3:-1]
+    return jnp.clip(far / PLACE_RANGE, -1.0, 1.0)

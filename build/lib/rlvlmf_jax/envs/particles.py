@@ -1,0 +1,236 @@
+"""Position-based dynamics in JAX for the deformable tasks: cloth and fluid particles.
+
+MJX's JAX backend has no flex, so cloth (Cloth Fold) and water (Pass Water) are
+particles advanced here, one environment at a time (vmap for a batch), with the MJX
+scene kept only for the rigid parts and the picture.
+
+* Cloth: position-based dynamics (Mueller et al. 2007, "Position Based Dynamics") on a
+  grid of particles joined by distance constraints -- stretch (grid neighbours), shear
+  (diagonals) and bending (particles two apart) -- the spring layout of FleX's cloth,
+  which SoftGym used. Constraints are solved Gauss-Seidel, one *colour* at a time: the
+  edges of one colour share no particle, so each colour is one gather, one vectorised
+  projection and one scatter (`edge_colors` builds the colouring once, in numpy).
+  Stiffness is corrected for the iteration count, ``k' = 1 - (1 - k)^(1/iters)``
+  (Mueller 2007, sec. 3.3), so a cloth behaves the same for any ``iterations``.
+  Self-collision uses a spatial hash rebuilt once per substep (`hash_neighbors`);
+  the table is a half-space with Coulomb-like friction.
+* Fluid: position-based fluids (Macklin & Mueller 2013, "Position Based Fluids"):
+  a density constraint per particle with the poly6 / spiky kernels, the relaxation
+  ``eps`` of eq. 11, the artificial pressure ``s_corr`` of eq. 13 against clumping
+  and XSPH viscosity. A glass of a few hundred particles is small, so neighbours are
+  all pairs (an [N, N] block per environment, which a GPU eats whole); the
+  container's walls are boxes handled as position projections in the glass frame.
+
+Everything is pure ``jax.numpy`` on fixed shapes: jit, vmap and scan apply.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+GRAVITY = jnp.array([0.0, 0.0, -9.81])
+
+
+# ============================================================================ cloth
+class GridPass(NamedTuple):
+    """One colour of one constraint family of a particle grid: the edges from ``(r, c)``
+    to ``(r + dr, c + dc)`` whose ``mask`` is set (no particle appears twice)."""
+
+    dr: int
+    dc: int
+    rest: float  # rest length
+    k: float  # per-iteration stiffness in (0, 1]
+    mask: np.ndarray  # [n - dr, n - |dc|] bool: this colour's edges
+
+
+def grid_passes(n: int, spacing: float, stiffness: tuple[float, float, float], iterations: int):
+    """Stretch, shear and bending constraints of an ``n x n`` grid as 12 coloured passes.
+
+    Families (FleX's spring grid): stretch (0, 1), (1, 0); shear (1, 1), (1, -1);
+    bending (0, 2), (2, 0). Each is split in two colours along its offset (edges
+    starting at an even / odd step), so a pass moves every particle at most once and
+    the sweep is Gauss-Seidel between passes. ``stiffness`` = (stretch, shear, bend)
+    for the whole solve; it is spread over ``iterations`` (Mueller 2007, sec. 3.3).
+    """
+    fams = [(0, 1, 1.0, stiffness[0]), (1, 0, 1.0, stiffness[0]),
+            (1, 1, np.sqrt(2.0), stiffness[1]), (1, -1, np.sqrt(2.0), stiffness[1]),
+            (0, 2, 2.0, stiffness[2]), (2, 0, 2.0, stiffness[2])]
+    out = []
+    for dr, dc, length, kk in fams:
+        r, c = np.meshgrid(np.arange(n - dr), np.arange(n - abs(dc)), indexing="ij")
+        step = (r // dr) if dr else (c // abs(dc))
+        k_it = 1.0 - (1.0 - kk) ** (1.0 / iterations)
+        for colour in (0, 1):
+            out.append(GridPass(dr, dc, float(length * spacing), float(k_it), step % 2 == colour))
+    return tuple(out)
+
+
+def _slices(n: int, dr: int, dc: int):
+    """Row/column slices of the edges' first and second particles, and their pads."""
+    ca = slice(max(0, -dc), n - max(0, dc))
+    cb = slice(max(0, dc), n + min(0, dc))
+    pad_a = ((0, dr), (ca.start, n - ca.stop), (0, 0))
+    pad_b = ((dr, 0), (cb.start, n - cb.stop), (0, 0))
+    return (slice(0, n - dr), ca), (slice(dr, n), cb), pad_a, pad_b
+
+
+def project_grid(x: jax.Array, w: jax.Array, passes) -> jax.Array:
+    """One Gauss-Seidel sweep over a grid's distance constraints (Mueller 2007, eq. 10-11).
+
+    ``x`` [n, n, 3] predicted positions, ``w`` [n, n] inverse masses (0 = pinned).
+    Every pass is dense slices and pads of the grid (no gather, no scatter), so it
+    fuses into a few elementwise kernels on any backend.
+    """
+    n = x.shape[0]
+    for ps in passes:
+        sa, sb, pad_a, pad_b = _slices(n, ps.dr, ps.dc)
+        xa, xb, wa, wb = x[sa], x[sb], w[sa][..., None], w[sb][..., None]
+        d = xb - xa
+        length = jnp.sqrt(jnp.sum(d * d, -1, keepdims=True) + 1e-12)
+        s = ps.k * (length - ps.rest) / (length * jnp.maximum(wa + wb, 1e-9))
+        corr = jnp.where(jnp.asarray(ps.mask)[..., None], s * d, 0.0)
+        x = x + jnp.pad(wa * corr, pad_a) + jnp.pad(-wb * corr, pad_b)
+    return x
+
+
+def grid_strain(x: jax.Array, passes) -> jax.Array:
+    """Largest relative stretch |l / rest - 1| over the stretch constraints (diagnostic)."""
+    n = x.shape[0]
+    worst = jnp.zeros(())
+    for ps in passes[:4]:  # the two stretch families, both colours
+        sa, sb, _, _ = _slices(n, ps.dr, ps.dc)
+        length = jnp.linalg.norm(x[sb] - x[sa], axis=-1)
+        worst = jnp.maximum(worst, jnp.max(jnp.abs(length / ps.rest - 1.0)))
+    return worst
+
+
+def hash_neighbors(x: jax.Array, cell: float, per_cell: int, table: int) -> jax.Array:
+    """Candidate neighbours within ``cell`` of every particle: int32 [N, 27 * per_cell].
+
+    A spatial hash (Teschner et al. 2003): particles sorted by the hash of their cell,
+    then for each of the 27 cells around a particle the first ``per_cell`` particles of
+    that cell are read off the sorted list (``searchsorted`` finds where a cell starts).
+    Missing entries are -1. Hash collisions only add candidates, which the caller's
+    distance test rejects; a cell with more than ``per_cell`` particles drops some.
+    """
+    n = x.shape[0]
+    c = jnp.floor(x / cell).astype(jnp.int32)  # [N, 3]
+
+    def key(ci):
+        h = (ci[..., 0] * 73856093) ^ (ci[..., 1] * 19349663) ^ (ci[..., 2] * 83492791)
+        return jnp.mod(h, table)
+
+    k = key(c)
+    order = jnp.argsort(k)
+    sk = k[order]
+    off = jnp.asarray(np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3))
+    nk = key(c[:, None, :] + off[None])  # [N, 27]
+    start = jnp.searchsorted(sk, nk.ravel()).reshape(n, 27)
+    slot = jnp.minimum(start[..., None] + jnp.arange(per_cell), n - 1)  # [N, 27, K]
+    ok = sk[slot] == nk[..., None]
+    cand = jnp.where(ok, order[slot], -1)
+    return cand.reshape(n, -1)
+
+
+def self_collide(x, w, cand, exclude, dist: float) -> jax.Array:
+    """Pushes apart candidate pairs closer than ``dist`` (Jacobi, gather only).
+
+    Each particle moves by its own share ``w_i / (w_i + w_j)`` of every overlap; its
+    partner does the same from its own candidate list, so no scatter is needed.
+    ``exclude(i, j)`` masks pairs that are close at rest (grid neighbours).
+    """
+    i = jnp.arange(x.shape[0])[:, None]
+    j = jnp.maximum(cand, 0)
+    d = x[:, None, :] - x[j]  # [N, M, 3]
+    r = jnp.sqrt(jnp.sum(d * d, -1) + 1e-12)
+    valid = (cand >= 0) & (j != i) & ~exclude(i, j) & (r < dist)
+    wi, wj = w[:, None], w[j]
+    share = jnp.where(valid, wi / jnp.maximum(wi + wj, 1e-9) * (dist - r) / r, 0.0)
+    push = jnp.sum(share[..., None] * d, 1)
+    return x + push / jnp.maximum(jnp.sum(valid, 1, keepdims=True), 1)
+
+
+def table_contact(x_prev, x, floor: float, friction: float):
+    """Keeps particles above ``floor`` and applies friction to those touching it.
+
+    Position-based friction (Macklin et al. 2014, sec. 6.1 simplified): a particle
+    in contact loses ``friction`` of its tangential displacement this substep.
+    """
+    below = x[:, 2] < floor
+    x = x.at[:, 2].set(jnp.maximum(x[:, 2], floor))
+    touch = (x[:, 2] <= floor + 1e-5)[:, None]
+    tangential = (x - x_prev) * jnp.array([1.0, 1.0, 0.0])
+    x = jnp.where(touch, x - friction * tangential, x)
+    del below
+    return x
+
+
+# ============================================================================ fluid
+class FluidParams(NamedTuple):
+    h: float  # kernel radius
+    rest_density: float  # rho_0 (mass 1 per particle)
+    eps: float  # constraint relaxation (eq. 11)
+    s_corr_k: float  # artificial pressure strength (eq. 13)
+    s_corr_dq: float  # as a fraction of h
+    viscosity: float  # XSPH c
+    iterations: int
+
+
+def poly6(r2, h):
+    """Poly6 kernel of squared distances (3-D)."""
+    c = 315.0 / (64.0 * jnp.pi * h**9)
+    return jnp.where(r2 < h * h, c * (h * h - r2) ** 3, 0.0)
+
+
+def spiky_grad(d, r, h):
+    """Gradient of the spiky kernel at offset ``d`` [..., 3] of length ``r`` [...]."""
+    c = -45.0 / (jnp.pi * h**6)
+    mag = jnp.where((r < h) & (r > 1e-9), c * (h - r) ** 2 / jnp.maximum(r, 1e-9), 0.0)
+    return mag[..., None] * d
+
+
+def rest_density_of_lattice(spacing: float, h: float) -> float:
+    """Density (unit masses) at a particle inside a cubic lattice of ``spacing``: the
+    rest density that makes a lattice at that spacing neither expand nor shrink."""
+    m = int(np.ceil(h / spacing)) + 1
+    g = np.arange(-m, m + 1) * spacing
+    r2 = (g[:, None, None] ** 2 + g[None, :, None] ** 2 + g[None, None, :] ** 2).ravel()
+    c = 315.0 / (64.0 * np.pi * h**9)
+    return float(np.sum(np.where(r2 < h * h, c * (h * h - r2) ** 3, 0.0)))
+
+
+def fluid_density_solve(p: jax.Array, prm: FluidParams, collide) -> jax.Array:
+    """Macklin & Mueller 2013, Algorithm 1, lines 8-19: density constraint iterations
+    with ``collide(p) -> p`` (the container) applied after every position update."""
+    h = prm.h
+    dq2 = (prm.s_corr_dq * h) ** 2
+    w_dq = poly6(jnp.asarray(dq2), h)
+
+    def body(_, p):
+        d = p[:, None, :] - p[None, :, :]  # [N, N, 3]
+        r2 = jnp.sum(d * d, -1)
+        r = jnp.sqrt(r2 + 1e-12)
+        rho = jnp.sum(poly6(r2, h), 1)
+        c = rho / prm.rest_density - 1.0
+        grad = spiky_grad(d, r, h) / prm.rest_density  # d W_ij / d p_i, scaled
+        g_i = jnp.sum(grad, 1)
+        denom = jnp.sum(g_i * g_i, -1) + jnp.sum(jnp.sum(grad * grad, -1), 1)
+        lam = -c / (denom + prm.eps)
+        s_corr = -prm.s_corr_k * (poly6(r2, h) / w_dq) ** 4
+        coef = lam[:, None] + lam[None, :] + s_corr
+        dp = jnp.sum(coef[..., None] * grad, 1)
+        return collide(p + dp)
+
+    return jax.lax.fori_loop(0, prm.iterations, body, p)
+
+
+def xsph(p: jax.Array, v: jax.Array, prm: FluidParams) -> jax.Array:
+    """XSPH viscosity (eq. 17): velocities blended with their neighbours'."""
+    d = p[:, None, :] - p[None, :, :]
+    wgt = poly6(jnp.sum(d * d, -1), prm.h)
+    dv = v[None, :, :] - v[:, None, :]
+    return v + prm.viscosity * jnp.sum(wgt[..., None] * dv, 1) / prm.rest_density

@@ -1,0 +1,198 @@
+"""Straighten Rope (SoftGym's RopeFlatten, as RL-VLM-F ran it) in MJX.
+
+SoftGym simulates the rope as FleX particles; MJX has no flex, so the rope here is a
+chain of ``n_links`` capsules joined by ball joints with a little bending stiffness and
+damping, lying on a table in a random curled configuration. Two pickers (mocap bodies)
+hold the two ends from the first step, as in the paper, through ``connect`` equalities
+between a site at each rope end and a site on each picker: a connect holds a *point*,
+as SoftGym's picker holds a particle, where a weld would also clamp the end links'
+orientation and stiffen the ends.
+
+* action: 6-D, the xyz deltas of the two pickers in [-1, 1], times ``ACTION_SCALE`` metres
+  a step; pickers stay above the table, inside the workspace, and never farther apart
+  than the rope is long (so a policy cannot tear the ends off the pickers).
+* observation: the ``n_links + 1`` points along the rope (link origins plus the tip),
+  xyz each: 12 points = the paper's 36-d state for the default 11 links.
+* GT progress and reward: end-to-end distance over rope length (1 = straight).
+* success: progress >= 0.95 at the step in question (the last step for an episode).
+
+Only rope-table contacts exist (the links never test each other), so MJX's contact
+count is 2 per link and one step stays cheap.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import State
+from rlvlmf_jax._mjx import mjx
+
+from rlvlmf_jax.envs.base import Task
+
+N_LINKS = 11  # 12 points -> the paper's 36-d state
+ACTION_SCALE = 0.02  # metres of picker motion per unit action per step
+WORKSPACE = 0.5  # pickers stay within |x|, |y| <= WORKSPACE
+MAX_HEIGHT = 0.3  # and below this height
+SUCCESS_RATIO = 0.95
+EXPERT_RATIO = 0.985  # the expert aims just short of taut
+EXPERT_LIFT = 0.03  # and lifts the ends this high so they slide freely
+
+
+def default_config() -> dict[str, Any]:
+    """Constructor arguments of `RopeStraighten` and their defaults."""
+    return {
+        "n_links": N_LINKS,
+        "length": 0.6,
+        "radius": 0.012,
+        "stiffness": 1e-3,
+        "damping": 2e-3,
+        "curl": (0.25, 0.45),
+        "bend_noise": 0.25,
+    }
+
+
+def rope_xml(n_links: int, length: float, radius: float, stiffness: float, damping: float) -> str:
+    """The scene of ``assets/rope_straighten.xml`` with a straight chain along +x spliced in.
+
+    Link ``i``'s body origin is its first end; its capsule runs along local +x. The
+    straight chain is only the reference pose: ``_reset_data`` curls it.
+    """
+    seg = length / n_links
+    mass = 0.05 / n_links  # a 50 g rope
+    geom = (
+        f'<geom type="capsule" fromto="0 0 0 {seg:.6f} 0 0" size="{radius}" mass="{mass:.6f}" '
+        f'material="rope" contype="1"/>'
+    )
+    joint = (
+        f'<joint type="ball" stiffness="{stiffness}" damping="{damping}" armature="2e-5"/>'
+    )
+    body = f'<site name="rope_end1" pos="{seg:.6f} 0 0" size="0.003"/>'
+    for i in reversed(range(n_links)):
+        head = '<freejoint name="root"/><site name="rope_end0" size="0.003"/>' if i == 0 else joint
+        pos = f"0 0 {radius}" if i == 0 else f"{seg:.6f} 0 0"
+        body = f'<body name="link{i}" pos="{pos}">{head}{geom}{body}</body>'
+    eq = (
+        '<connect site1="rope_end0" site2="picker0"/>'
+        '<connect site1="rope_end1" site2="picker1"/>'
+    )
+    assets = resources.files("rlvlmf_jax.envs").joinpath("assets")
+    xml = assets.joinpath("rope_straighten.xml").read_text()
+    return xml.replace("<!-- ROPE -->", body).replace("<!-- EQUALITY -->", eq)
+
+
+class RopeStraighten(Task):
+    name = "rope-straighten"
+    goal = "to straighten the blue rope"
+    horizon = 75  # SoftGym RopeFlatten's episode length
+    camera = "topdown"
+    hidden_groups = (2,)  # the pickers: the images show the rope and the table only
+    image_size = 64
+    vlm_image_size = 300
+    success_rule = "end-to-end distance of the rope >= 0.95 of its length"
+
+    def __init__(
+        self,
+        n_links: int = N_LINKS,
+        length: float = 0.6,
+        radius: float = 0.012,
+        stiffness: float = 1e-3,
+        damping: float = 2e-3,
+        curl: tuple[float, float] = (0.25, 0.45),
+        bend_noise: float = 0.25,
+    ):
+        """``n_links`` capsules make a rope ``length`` m long and ``radius`` m thick; the
+        ball joints have ``stiffness`` (N m / rad) towards straight and ``damping``.
+        At reset every joint bends by a curl drawn from ``curl`` (rad, either sense) plus
+        uniform noise of half-width ``bend_noise``: an arc whose ends are 0.3-0.8 of the
+        rope length apart, so no episode starts solved."""
+        super().__init__(rope_xml(n_links, length, radius, stiffness, damping), n_substeps=10)
+        self.n_links, self.length, self.radius = int(n_links), float(length), float(radius)
+        self.curl, self.bend_noise = tuple(map(float, curl)), float(bend_noise)
+        m = self.mj_model
+        self._links = np.array([m.body(f"link{i}").id for i in range(self.n_links)])
+        self._tip = m.site("rope_end1").id
+
+    @property
+    def action_size(self) -> int:
+        return 6
+
+    # ---------------------------------------------------------------- state
+    def points(self, data: mjx.Data) -> jax.Array:
+        """[n_links + 1, 3] points along the rope: every link's first end, then the tip."""
+        return jnp.concatenate([data.xpos[self._links], data.site_xpos[self._tip][None]])
+
+    def _observe(self, data: mjx.Data) -> jax.Array:
+        return self.points(data).reshape(-1)
+
+    def _progress(self, data: mjx.Data) -> jax.Array:
+        p = self.points(data)
+        return jnp.linalg.norm(p[-1] - p[0]) / self.length
+
+    def _reward(self, data: mjx.Data, action: jax.Array) -> jax.Array:
+        del action
+        return self._progress(data)
+
+    def _success_now(self, data: mjx.Data) -> jax.Array:
+        return self._progress(data) >= SUCCESS_RATIO
+
+    # ---------------------------------------------------------------- dynamics
+    def _reset_data(self, rng: jax.Array) -> mjx.Data:
+        """A planar arc with noisy bends, heading and centre random, ends in the pickers."""
+        k_head, k_curl, k_sign, k_noise, k_shift = jax.random.split(rng, 5)
+        n, seg = self.n_links, self.length / self.n_links
+        heading = jax.random.uniform(k_head, (), minval=0.0, maxval=2 * jnp.pi)
+        curl = jax.random.uniform(k_curl, (), minval=self.curl[0], maxval=self.curl[1])
+        curl = curl * jnp.where(jax.random.bernoulli(k_sign), 1.0, -1.0)
+        noise = self.bend_noise
+        bends = curl + jax.random.uniform(k_noise, (n - 1,), minval=-noise, maxval=noise)
+        angles = heading + jnp.concatenate([jnp.zeros(1), jnp.cumsum(bends)])  # [n]
+        steps = seg * jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
+        xy = jnp.concatenate([jnp.zeros((1, 2)), jnp.cumsum(steps, 0)])  # [n + 1, 2]
+        shift = jax.random.uniform(k_shift, (2,), minval=-0.05, maxval=0.05)
+        xy = xy - xy.mean(0) + shift
+        z = jnp.full((n + 1, 1), self.radius)
+        pts = jnp.concatenate([xy, z], -1)
+
+        def rot_z(a):
+            return jnp.stack([jnp.cos(a / 2), 0.0 * a, 0.0 * a, jnp.sin(a / 2)], -1)
+
+        qpos = jnp.concatenate([pts[0], rot_z(heading), rot_z(bends).reshape(-1)])
+        data = mjx.make_data(self.mjx_model)
+        mocap = jnp.stack([pts[0], pts[-1]]).astype(data.mocap_pos.dtype)
+        return data.replace(qpos=qpos.astype(data.qpos.dtype), mocap_pos=mocap)
+
+    def _apply_action(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+        target = data.mocap_pos + action.reshape(2, 3) * ACTION_SCALE
+        lo = jnp.array([-WORKSPACE, -WORKSPACE, self.radius])
+        hi = jnp.array([WORKSPACE, WORKSPACE, MAX_HEIGHT])
+        target = jnp.clip(target, lo, hi)
+        # Pull both pickers back towards their midpoint if they would overstretch the rope.
+        mid = target.mean(0)
+        gap = jnp.linalg.norm(target[1] - target[0])
+        scale = jnp.minimum(1.0, self.length / jnp.maximum(gap, 1e-6))
+        target = mid + (target - mid) * scale
+        return data.replace(mocap_pos=target)
+
+
+
+def expert_policy(task: RopeStraighten, state: State, key: jax.Array | None = None) -> jax.Array:
+    """Scripted expert: pull the two ends apart along the line through them, lifted a little.
+
+    The targets are symmetric about the pickers' midpoint, ``EXPERT_RATIO`` of the rope
+    length apart, so the rope ends up taut but not pulled against the distance clamp.
+    ``key`` is unused (the expert is deterministic); it keeps the policy signature uniform.
+    """
+    del key
+    cur = state.pipeline_state.mocap_pos  # [2, 3]
+    mid = cur.mean(0)
+    d = (cur[1] - cur[0]).at[2].set(0.0)
+    norm = jnp.linalg.norm(d)
+    d = jnp.where(norm > 1e-6, d / jnp.maximum(norm, 1e-6), jnp.array([1.0, 0.0, 0.0]))
+    half = 0.5 * EXPERT_RATIO * task.length * d
+    z = jnp.array([0.0, 0.0, 1.0]) * (task.radius + EXPERT_LIFT)
+    target = jnp.stack([mid - half, mid + half]).at[:, 2].set(0.0) + z
+    return jnp.clip((target - cur) / ACTION_SCALE, -1.0, 1.0).reshape(-1)

@@ -1,0 +1,122 @@
+"""MetaWorld v2 Soccer in MJX: push (or carry) the soccer ball into the goal.
+
+MetaWorld's layout: the ball (radius 0.026 m) starts at (0, 0.6) and the goal at
+(0, 0.9); randomised, the ball comes from x in [-0.1, 0.1], y in [0.6, 0.7] and the goal
+from x in [-0.1, 0.1], y in [0.8, 0.9], at least 0.15 m apart in the plane. Success, as
+MetaWorld: the ball within 0.07 m of the goal position (the goal body's origin on the
+table, 0.1 m behind the goal line). GT progress, as the paper: -||ball - goal||.
+
+The paper starts the gripper close to the object; here the hand starts 0.1 m behind the
+ball, its claw tips at the ball's centre height, ready to push it. The goal is a mocap body so each environment of a batch can
+place it anywhere without a batched model. The object quaternion in the observation is
+scipy's (x, y, z, w), as MetaWorld's soccer observation.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State
+from mujoco import mjx
+from rlvlmf_jax.envs import sawyer
+
+BALL_INIT = (0.0, 0.6, 0.026)
+GOAL_INIT = (0.0, 0.9, 0.0)
+BALL_LOW, BALL_HIGH = (-0.1, 0.6), (0.1, 0.7)
+GOAL_LOW, GOAL_HIGH = (-0.1, 0.8), (0.1, 0.9)
+MIN_SEPARATION = 0.15
+SUCCESS_RADIUS = 0.07
+BALL_RADIUS = 0.026
+
+
+def default_config() -> dict[str, Any]:
+    """Constructor arguments of `Soccer` and their defaults."""
+    return {"randomize": False, "goal_observable": True}
+
+
+class Soccer(sawyer.SawyerTask):
+    name = "soccer"
+    goal = "to move the soccer ball into the goal"
+    camera = "soccer"
+    success_rule = "the ball's centre within 0.07 m of the goal position (MetaWorld v2)"
+    hand_init = (0.0, 0.5, 0.07)
+
+    def __init__(self, randomize: bool = False, goal_observable: bool = True):
+        super().__init__("soccer", randomize=randomize, goal_observable=goal_observable)
+        self._ball = self.mj_model.body("soccer_ball").id
+        self._qadr = int(self.mj_model.jnt_qposadr[self.mj_model.joint("ball").id])
+
+    def ball_pos(self, data: mjx.Data) -> jax.Array:
+        return data.xpos[self._ball]
+
+    def _reset_objects(self, rng, qpos, mocap_pos):
+        ball, goal = jnp.asarray(BALL_INIT), jnp.asarray(GOAL_INIT)
+        if self.randomize:
+            ball_xy, goal_xy = _separated_pair(rng)
+            ball = ball.at[:2].set(ball_xy)
+            goal = goal.at[:2].set(goal_xy)
+        a = self._qadr
+        qpos = qpos.at[a : a + 3].set(ball).at[a + 3 : a + 7].set(jnp.array([1.0, 0, 0, 0]))
+        return qpos, mocap_pos.at[1].set(goal)
+
+    def _object_pose(self, data):
+        w, x, y, z = data.xquat[self._ball]
+        quat = jnp.stack([x, y, z, w]) * jnp.where(w < 0, -1.0, 1.0)
+        return self.ball_pos(data), quat
+
+    def _goal(self, data):
+        return data.mocap_pos[1]
+
+    def _progress(self, data):
+        return -jnp.linalg.norm(self.ball_pos(data) - self._goal(data))
+
+    def _success_now(self, data):
+        return jnp.linalg.norm(self.ball_pos(data) - self._goal(data)) <= SUCCESS_RADIUS
+
+    def _reward(self, data, action):
+        """MetaWorld v2's soccer reward shape in [0, 10]: 3 x reach + 6.5 x in-place,
+        10 on success. In-place uses MetaWorld's x-weighted distance; the margins are the
+        nominal start distances (MetaWorld's per-episode margins need extra state)."""
+        del action
+        ball, goal = self.ball_pos(data), self._goal(data)
+        scale = jnp.array([3.0, 1.0, 1.0])
+        to_goal = jnp.linalg.norm((ball - goal) * scale)
+        in_place = sawyer.tolerance(to_goal, SUCCESS_RADIUS, margin=0.3)
+        reach_margin = jnp.linalg.norm(jnp.asarray(BALL_INIT) - self.init_tcp)
+        reach = sawyer.tolerance(jnp.linalg.norm(self.tcp(data) - ball), 0.02, reach_margin)
+        reward = 3.0 * reach + 6.5 * in_place
+        return jnp.where(to_goal < SUCCESS_RADIUS, 10.0, reward)
+
+
+def _separated_pair(rng: jax.Array, tries: int = 16) -> tuple[jax.Array, jax.Array]:
+    """MetaWorld's rejection sampling of ball and goal, with a fixed number of tries (the
+    first separated pair wins; all 16 failing has probability < 1e-9)."""
+    k_ball, k_goal = jax.random.split(rng)
+    balls = jax.vmap(lambda k: sawyer.uniform(k, BALL_LOW, BALL_HIGH))(
+        jax.random.split(k_ball, tries)
+    )
+    goals = jax.vmap(lambda k: sawyer.uniform(k, GOAL_LOW, GOAL_HIGH))(
+        jax.random.split(k_goal, tries)
+    )
+    ok = jnp.linalg.norm(balls - goals, axis=-1) >= MIN_SEPARATION
+    i = jnp.argmax(ok)
+    return balls[i], goals[i]
+
+
+def expert_policy(task: Soccer, state: State) -> jax.Array:
+    """Scripted expert: grasp the ball, carry it in through the goal mouth, let go.
+
+    Stateless (reads only the physics state), so it runs under jit and vmap. The ball is
+    dragged first to a point 0.16 m in front of the goal, unless it is already in line
+    with the mouth, so that it never meets a side net, then to the goal centre.
+    """
+    d = state.pipeline_state
+    ball, goal = task.ball_pos(d), task._goal(d)
+    mouth = goal + jnp.array([0.0, -0.16, 0.0])
+    in_line = (jnp.abs(ball[0] - goal[0]) < 0.02) | (ball[1] > goal[1] - 0.1)
+    destination = jnp.where(in_line, goal, mouth)
+    release = jnp.linalg.norm((ball - goal)[:2]) < 0.02
+    held_opening = 2 * (BALL_RADIUS + 0.008) / 0.1
+    return sawyer.grasp_and_carry(task, d, ball, destination, held_opening, BALL_INIT[2] - 0.012, release)

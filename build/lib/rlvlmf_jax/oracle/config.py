@@ -1,0 +1,254 @@
+"""Oracle configuration: frozen dataclasses, named backends, TOML or JSON files.
+
+A config file names backends and (optionally) prices and oracle settings::
+
+    [oracle]                     # OracleConfig fields, all optional
+    backend = "gpt4o"
+    max_in_flight = 16
+
+    [backends.gpt4o]             # BackendConfig fields; `name` is the table's key
+    protocol = "openai"
+    base_url = "https://api.openai.com/v1"
+    model = "gpt-4o"
+    api_key_env = "OPENAI_API_KEY"
+
+    [prices."gpt-4o"]            # USD per million tokens, per model
+    input_per_mtok = 2.5
+    output_per_mtok = 10.0
+
+Secrets never live here: a backend names the *environment variable* holding its key,
+and the key is read only when a client is built (``resolve_api_key``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rlvlmf_jax.oracle.prompts import PROMPTS
+
+PROTOCOLS = ("openai", "gemini")
+
+
+class OracleConfigError(ValueError):
+    """A mistake in oracle settings (bad key, unknown backend, missing env var)."""
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """One model endpoint and how to talk to it."""
+
+    name: str = "openai"
+    """The name `--backend` and config files use for this endpoint."""
+    protocol: str = "openai"
+    """Wire protocol: "openai" (chat completions: OpenAI, vLLM, SGLang, Ollama, LM Studio)
+    or "gemini" (Google's generateContent REST API)."""
+    base_url: str = "https://api.openai.com/v1"
+    """API root; "/chat/completions" or "/models/{model}:generateContent" is appended."""
+    model: str = "gpt-4o"
+    """Model that sees the images (analysis stage, single stage, score)."""
+    label_model: str | None = None
+    """Model for the text-only labelling stage; None means `model`. A cheaper text
+    model works here: the stage only reads the analysis text (paper §4.1, footnote)."""
+    api_key_env: str | None = "OPENAI_API_KEY"
+    """Environment variable holding the API key; None or "" for servers without auth."""
+    image_size: int | None = None
+    """Longer image side in pixels sent to the model; None sends images as rendered."""
+    image_format: str = "png"
+    """"png" (lossless) or "jpeg" (smaller requests)."""
+    jpeg_quality: int = 90
+    """JPEG quality when image_format is "jpeg"."""
+    image_detail: str | None = None
+    """OpenAI's image "detail" ("low", "high", "auto"); None leaves it out."""
+    max_tokens: int | None = 1024
+    """Reply token cap per call; None leaves it to the server."""
+    max_tokens_field: str = "max_tokens"
+    """OpenAI field carrying max_tokens; newer OpenAI models want "max_completion_tokens"."""
+    temperature: float | None = 0.0
+    """Sampling temperature; None leaves it out (some reasoning models reject it)."""
+
+    def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise OracleConfigError(f"backend {self.name!r}: protocol must be one of {PROTOCOLS}")
+        if self.image_format not in ("png", "jpeg"):
+            raise OracleConfigError(f"backend {self.name!r}: image_format must be png or jpeg")
+        if not self.base_url.startswith(("http://", "https://")):
+            raise OracleConfigError(f"backend {self.name!r}: base_url must start with http(s)://")
+
+
+@dataclass(frozen=True)
+class ModelPrice:
+    """What a model costs, for the per-session cost estimate."""
+
+    model: str
+    """Model name exactly as sent in requests."""
+    input_per_mtok: float = 0.0
+    """USD per million prompt (input) tokens."""
+    output_per_mtok: float = 0.0
+    """USD per million completion (output, including reasoning) tokens."""
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    """How the VLM oracle asks, how hard it tries, and what it may spend."""
+
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    """The endpoint to query."""
+    prompt: str = "two_stage"
+    """"two_stage" (the paper's method), "single_stage" (its ablation) or "score"."""
+    order_swap: bool = False
+    """Ask (a, b) and (b, a) and keep a label only when both orders agree (2x queries)."""
+    max_in_flight: int = 8
+    """Pairs being labelled at once; each holds at most one HTTP request open."""
+    requests_per_minute: float | None = None
+    """Cap on HTTP requests per minute across all threads (retries count); None = none."""
+    max_queries: int | None = None
+    """Hard cap on pair queries sent to the model this process (cache hits are free);
+    pairs past it get -1 with reason "budget"."""
+    connect_timeout_s: float = 10.0
+    """Seconds to open a connection."""
+    timeout_s: float = 120.0
+    """Seconds to wait for a reply once connected (a hung server counts as a failure)."""
+    max_retries: int = 6
+    """Retries per HTTP call on 429, 5xx, timeouts, resets and malformed replies."""
+    backoff_base_s: float = 1.0
+    """First retry delay; it doubles each retry."""
+    backoff_max_s: float = 60.0
+    """Largest backoff delay."""
+    jitter: float = 0.5
+    """Fraction of each backoff delay drawn at random, so threads do not retry in step."""
+    max_retry_after_s: float = 300.0
+    """Longest Retry-After the client will honour."""
+    cache_path: str | None = None
+    """SQLite label cache; None keeps no cache (every run pays again)."""
+    store_images: bool = True
+    """Keep the encoded images in the cache, for reports and dataset export."""
+    cache_sync: str = "normal"
+    """"normal": a committed label survives the process dying (SIGKILL, OOM); "full":
+    also an OS crash or power cut, at the cost of an fsync per commit."""
+    log_path: str | None = None
+    """JSONL file getting one line per labelling session (counts, tokens, cost)."""
+    prices: tuple[ModelPrice, ...] = ()
+    """Per-model prices for the cost estimate; models without a price cost "unknown"."""
+    seed: int | None = None
+    """Seed for the retry jitter (tests); None draws from the OS."""
+
+    def __post_init__(self) -> None:
+        if self.prompt not in PROMPTS:
+            raise OracleConfigError(f"prompt must be one of {PROMPTS}, got {self.prompt!r}")
+        if self.max_in_flight < 1:
+            raise OracleConfigError("max_in_flight must be >= 1")
+        if self.max_retries < 0:
+            raise OracleConfigError("max_retries must be >= 0")
+
+    def price_of(self, model: str) -> ModelPrice | None:
+        return next((p for p in self.prices if p.model == model), None)
+
+
+PRESETS: dict[str, BackendConfig] = {
+    "openai": BackendConfig(),
+    "gemini": BackendConfig(
+        name="gemini",
+        protocol="gemini",
+        base_url="https://generativelanguage.googleapis.com/v1beta",
+        model="gemini-2.5-flash",
+        api_key_env="GEMINI_API_KEY",
+    ),
+    "vllm": BackendConfig(
+        name="vllm", base_url="http://127.0.0.1:8000/v1", model="Qwen/Qwen2.5-VL-7B-Instruct",
+        api_key_env=None,
+    ),
+    "ollama": BackendConfig(
+        name="ollama", base_url="http://127.0.0.1:11434/v1", model="qwen2.5vl:7b", api_key_env=None
+    ),
+}
+
+
+def _build(cls, raw: dict[str, Any], where: str, **extra):
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - names)
+    if unknown:
+        raise OracleConfigError(f"{where}: unknown key(s) {unknown}; valid: {sorted(names)}")
+    try:
+        return cls(**{**raw, **extra})
+    except TypeError as err:
+        raise OracleConfigError(f"{where}: {err}") from None
+
+
+@dataclass(frozen=True)
+class ConfigFile:
+    """What a config file holds, parsed and checked."""
+
+    backends: dict[str, BackendConfig]
+    """Named backends (presets included, file entries override them)."""
+    prices: tuple[ModelPrice, ...] = ()
+    """Per-model prices."""
+    oracle: dict[str, Any] = field(default_factory=dict)
+    """Raw [oracle] settings, applied by `make_config`."""
+
+
+def load_config_file(path: str | os.PathLike | None) -> ConfigFile:
+    """Reads a .toml or .json oracle config (None gives the built-in presets only)."""
+    if path is None:
+        return ConfigFile(dict(PRESETS))
+    path = Path(path)
+    text = path.read_text()
+    try:
+        raw = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as err:
+        raise OracleConfigError(f"{path}: cannot parse: {err}") from None
+    unknown = sorted(set(raw) - {"oracle", "backends", "prices"})
+    if unknown:
+        raise OracleConfigError(f"{path}: unknown section(s) {unknown}")
+    backends = dict(PRESETS)
+    for name, table in raw.get("backends", {}).items():
+        base = dataclasses.asdict(backends.get(name, BackendConfig()))
+        base.update(table)
+        base["name"] = name
+        backends[name] = _build(BackendConfig, base, f"{path}: backends.{name}")
+    prices = tuple(
+        _build(ModelPrice, table, f"{path}: prices.{m}", model=m)
+        for m, table in raw.get("prices", {}).items()
+    )
+    return ConfigFile(backends, prices, dict(raw.get("oracle", {})))
+
+
+def make_config(
+    file: ConfigFile | None = None,
+    backend: str | None = None,
+    backend_overrides: dict[str, Any] | None = None,
+    **oracle_overrides: Any,
+) -> OracleConfig:
+    """Combines a config file, a backend name and overrides (None values are ignored).
+
+    Precedence: explicit overrides > the file's [oracle] table > defaults.
+    """
+    file = file or load_config_file(None)
+    settings = {**file.oracle, **{k: v for k, v in oracle_overrides.items() if v is not None}}
+    name = backend or settings.pop("backend", None) or "openai"
+    settings.pop("backend", None)
+    if name not in file.backends:
+        raise OracleConfigError(f"unknown backend {name!r}; known: {sorted(file.backends)}")
+    chosen = file.backends[name]
+    changes = {k: v for k, v in (backend_overrides or {}).items() if v is not None}
+    if changes:
+        chosen = _build(BackendConfig, {**dataclasses.asdict(chosen), **changes}, f"backend {name}")
+    return _build(OracleConfig, settings, "oracle settings", backend=chosen, prices=file.prices)
+
+
+def resolve_api_key(backend: BackendConfig) -> str | None:
+    """Reads the backend's key from its environment variable (never from anywhere else)."""
+    if not backend.api_key_env:
+        return None
+    key = os.environ.get(backend.api_key_env, "").strip()
+    if not key:
+        raise OracleConfigError(
+            f"backend {backend.name!r} reads its API key from ${backend.api_key_env}, "
+            "which is not set (set it, or set api_key_env to \"\" for a server without auth)"
+        )
+    return key

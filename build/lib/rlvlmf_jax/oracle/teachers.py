@@ -1,0 +1,180 @@
+"""Scripted teachers: preference labels computed from ground-truth task progress.
+
+Two families, both behind the same :class:`~rlvlmf_jax.oracle.base.Oracle` interface
+as the VLM clients, so a run switches teacher with one flag:
+
+* :class:`GTPreference` -- the "GT preference" baseline, with B-Pref's noise models
+  (Lee et al. 2021, "B-Pref: Benchmarking Preference-Based RL"): a stochastic teacher
+  (Bradley-Terry with rationality ``beta``), a myopic one (discount ``gamma`` over the
+  segment, recent frames weigh more), mistakes (label flipped with probability
+  ``epsilon``), skips (no label when both segments are poor) and "equal" answers (when
+  the two are too close to call). With the defaults it is B-Pref's perfect oracle.
+* :class:`SimulatedVLM` -- a stand-in for a real VLM with the error profile the paper
+  measured (its label-accuracy figure): the further apart two images are in task
+  progress, the more often it answers, and the more often it is right.
+
+Progress arrives per frame in the :class:`PairBatch` (``[N]`` for single images, the
+paper's setting, or ``[N, H]`` for segments of H frames). Teachers are numpy-only and
+seeded, so a run with a scripted teacher is reproducible.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from rlvlmf_jax.oracle.base import (EQUAL, FIRST, NO_PREFERENCE, SECOND, BaseOracle, LabelBatch,
+                                    PairBatch, Reason)
+
+
+def segment_returns(progress: np.ndarray, gamma: float = 1.0) -> np.ndarray:
+    """Sum of per-frame progress over each segment, frame t weighted ``gamma**(H-1-t)``.
+
+    ``progress`` is ``[N]`` (one frame a segment) or ``[N, H]``. ``gamma = 1`` is the
+    plain sum; ``gamma < 1`` is B-Pref's myopic teacher, who remembers the end best.
+    """
+    p = np.asarray(progress, np.float64)
+    if p.ndim == 1:
+        return p
+    h = p.shape[1]
+    weights = gamma ** np.arange(h - 1, -1, -1, dtype=np.float64)
+    return p @ weights
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseModel:
+    """B-Pref's scripted-teacher parameters (defaults: the perfect oracle)."""
+
+    beta: float = np.inf
+    """Rationality of the stochastic teacher: P[second] = sigmoid(beta * (R1 - R0)).
+    ``inf`` always picks the better segment."""
+    gamma: float = 1.0
+    """Myopia: discount applied to earlier frames of a segment (1 = none)."""
+    epsilon: float = 0.0
+    """Probability that a label (0/1) is flipped: an honest mistake."""
+    skip_threshold: float = -np.inf
+    """Skip (label -1) when both segments' returns are below this value."""
+    equal_threshold: float = 0.0
+    """Answer "equal" when |R1 - R0| is below this value (0 disables it)."""
+
+    def __post_init__(self):
+        if not self.beta > 0:
+            raise ValueError(f"beta must be > 0 (inf for a rational teacher), got {self.beta}")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not 0 <= self.epsilon <= 1:
+            raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon}")
+        if self.equal_threshold < 0:
+            raise ValueError(f"equal_threshold must be >= 0, got {self.equal_threshold}")
+
+
+def noisy_preferences(
+    returns_a: np.ndarray, returns_b: np.ndarray, noise: NoiseModel, rng: np.random.Generator
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """B-Pref's label rules, applied in its order: skip, equal, choose, mistake."""
+    ra, rb = np.asarray(returns_a, np.float64), np.asarray(returns_b, np.float64)
+    n = ra.shape[0]
+    if np.isinf(noise.beta):
+        second = rb > ra
+    else:
+        p_second = 1.0 / (1.0 + np.exp(-noise.beta * (rb - ra)))
+        second = rng.random(n) < p_second
+    labels = np.where(second, SECOND, FIRST).astype(np.int8)
+    flip = rng.random(n) < noise.epsilon
+    labels[flip] = 1 - labels[flip]
+    reasons = np.full(n, Reason.OK, dtype=object)
+    equal = np.abs(rb - ra) < noise.equal_threshold
+    labels[equal], reasons[equal] = EQUAL, Reason.EQUAL
+    skip = np.maximum(ra, rb) < noise.skip_threshold
+    labels[skip], reasons[skip] = NO_PREFERENCE, Reason.SKIP
+    return labels, tuple(reasons)
+
+
+def _require_progress(pairs: PairBatch, who: str) -> tuple[np.ndarray, np.ndarray]:
+    if pairs.progress_a is None or pairs.progress_b is None:
+        raise ValueError(f"{who} labels from ground-truth progress; the PairBatch carries none")
+    return np.asarray(pairs.progress_a), np.asarray(pairs.progress_b)
+
+
+class GTPreference(BaseOracle):
+    """Labels from ground-truth progress, optionally through B-Pref's noise models."""
+
+    def __init__(self, noise: NoiseModel = NoiseModel(), seed: int = 0):
+        super().__init__()
+        self.noise = noise
+        self._rng = np.random.default_rng(seed)
+
+    def label(self, pairs: PairBatch) -> LabelBatch:
+        pa, pb = _require_progress(pairs, "GTPreference")
+        ra = segment_returns(pa, self.noise.gamma)
+        rb = segment_returns(pb, self.noise.gamma)
+        labels, reasons = noisy_preferences(ra, rb, self.noise, self._rng)
+        return LabelBatch(labels, reasons)
+
+
+@dataclasses.dataclass(frozen=True)
+class VLMErrorProfile:
+    """How a simulated VLM errs as a function of the progress gap g in [0, 1].
+
+    P[no preference | g] = unsure_at_zero + (unsure_at_one - unsure_at_zero) * g
+    P[correct | answered, g] = correct_at_zero + (correct_at_one - correct_at_zero) * g**shape
+
+    The defaults follow the trend of the paper's label-accuracy figure (CartPole,
+    drawer, soccer): near chance with many "no preference" answers when two images are
+    close in progress, mostly right and rarely unsure when they are far apart.
+    """
+
+    unsure_at_zero: float = 0.45
+    """Share of "no preference" answers for two images of equal progress."""
+    unsure_at_one: float = 0.05
+    """Share of "no preference" answers for the largest progress gap."""
+    correct_at_zero: float = 0.55
+    """Accuracy of the answered labels at a zero gap (0.5 is chance)."""
+    correct_at_one: float = 0.97
+    """Accuracy of the answered labels at the largest gap."""
+    shape: float = 0.5
+    """Curvature of accuracy in the gap (< 1: accuracy rises fast for small gaps)."""
+
+    def __post_init__(self):
+        for name in ("unsure_at_zero", "unsure_at_one", "correct_at_zero", "correct_at_one"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be a probability, got {getattr(self, name)}")
+        if self.shape <= 0:
+            raise ValueError(f"shape must be > 0, got {self.shape}")
+
+    def unsure(self, gap: np.ndarray) -> np.ndarray:
+        return self.unsure_at_zero + (self.unsure_at_one - self.unsure_at_zero) * gap
+
+    def correct(self, gap: np.ndarray) -> np.ndarray:
+        return self.correct_at_zero + (self.correct_at_one - self.correct_at_zero) * gap**self.shape
+
+
+class SimulatedVLM(BaseOracle):
+    """A VLM stand-in whose accuracy and "unsure" rate depend on the progress gap.
+
+    ``progress_range`` is the span of the task's progress (the gap is divided by it
+    and clipped to [0, 1]); CartPole's progress already lies in [0, 1].
+    """
+
+    def __init__(self, profile: VLMErrorProfile = VLMErrorProfile(), progress_range: float = 1.0,
+                 seed: int = 0):
+        super().__init__()
+        if not progress_range > 0:
+            raise ValueError(f"progress_range must be > 0, got {progress_range}")
+        self.profile = profile
+        self.progress_range = float(progress_range)
+        self._rng = np.random.default_rng(seed)
+
+    def label(self, pairs: PairBatch) -> LabelBatch:
+        pa, pb = _require_progress(pairs, "SimulatedVLM")
+        ra, rb = segment_returns(pa), segment_returns(pb)
+        gap = np.clip(np.abs(rb - ra) / self.progress_range, 0.0, 1.0)
+        n = gap.shape[0]
+        truth = np.where(rb > ra, SECOND, FIRST).astype(np.int8)
+        right = self._rng.random(n) < self.profile.correct(gap)
+        labels = np.where(right, truth, 1 - truth).astype(np.int8)
+        unsure = self._rng.random(n) < self.profile.unsure(gap)
+        labels[unsure] = NO_PREFERENCE
+        reasons = tuple(Reason.NO_PREFERENCE if u else Reason.OK for u in unsure)
+        return LabelBatch(labels, reasons)

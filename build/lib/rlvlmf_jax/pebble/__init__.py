@@ -1,0 +1,1 @@
+"""pebble (placeholder package; filled by its issue)."""

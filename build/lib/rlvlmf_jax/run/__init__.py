@@ -1,0 +1,1 @@
+"""run (placeholder package; filled by its issue)."""

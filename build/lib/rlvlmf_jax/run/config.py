@@ -1,0 +1,312 @@
+"""Run configuration: frozen dataclasses, TOML presets, ``key=value`` overrides.
+
+A ``RunConfig`` holds the top-level choices (task, reward source, steps, seeds) and
+one section per part: ``sac`` (:class:`~rlvlmf_jax.sac.SACConfig`), ``train``
+(:class:`~rlvlmf_jax.sac.TrainConfig`), ``eval`` and ``log``. Every field carries a
+docstring (the string literal under it); :func:`field_docs` reads them back.
+
+Resolution order: dataclass defaults (the authors' MetaWorld values), then a preset
+(``configs/NAME.toml``; by default the one named after the task, when it exists), then
+``section.field=value`` overrides from the command line. Unknown keys and bad values
+raise ``ConfigError`` with a one-line message.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import json
+import textwrap
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+from rlvlmf_jax.sac.config import SACConfig
+from rlvlmf_jax.sac.training import TrainConfig
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+REWARDS = ("gt", "sparse")
+
+
+class ConfigError(ValueError):
+    """A bad key or value in a preset or an override (one line)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    episodes: int = 10
+    """Evaluation episodes per seed, deterministic policy, random initial states."""
+    every: int = 10_000
+    """Environment steps per seed between evaluations (at the first chunk boundary at
+    or after each multiple); the end of the run is always evaluated. 0: only the end."""
+
+    def validate(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"eval.episodes must be >= 1, got {self.episodes}")
+        if self.every < 0:
+            raise ValueError(f"eval.every must be >= 0, got {self.every}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LogConfig:
+    checkpoint_every: int = 50_000
+    """Environment steps per seed between checkpoints (at chunk boundaries); the end of
+    the run is always saved. 0: only the end."""
+    keep_checkpoints: int = 2
+    """Checkpoints kept on disk (the newest ones)."""
+    progress: bool = True
+    """Show a progress bar (env steps/s, ETA) on stderr."""
+    tensorboard: bool = True
+    """Write TensorBoard event files under RUN_DIR/tb next to metrics.jsonl."""
+
+    def validate(self) -> None:
+        if self.checkpoint_every < 0:
+            raise ValueError("log.checkpoint_every must be >= 0")
+        if self.keep_checkpoints < 1:
+            raise ValueError("log.keep_checkpoints must be >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    task: str = "cartpole"
+    """Registered task name (`rlvlmf tasks` lists them)."""
+    reward: str = "gt"
+    """Reward the learner trains on: gt (the task's dense reward) or sparse (1 on the
+    steps where the task's success test holds)."""
+    steps: int = 1_000_000
+    """Environment steps per seed (all num_envs environments together)."""
+    seeds: int = 1
+    """Independent runs trained together as one vmapped program."""
+    seed: int = 0
+    """Base random seed; run i of a multi-seed run uses fold_in(PRNGKey(seed), i)."""
+    preset: str = ""
+    """Preset the values started from (informational; set by the loader)."""
+    sac: SACConfig = SACConfig()
+    """SAC learner hyperparameters."""
+    train: TrainConfig = TrainConfig()
+    """Environment interaction and update schedule."""
+    eval: EvalConfig = EvalConfig()
+    """Evaluation schedule."""
+    log: LogConfig = LogConfig()
+    """Logging and checkpoints."""
+
+    def validate(self) -> None:
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
+        if self.seeds < 1:
+            raise ValueError(f"seeds must be >= 1, got {self.seeds}")
+        chunk = self.train.chunk_steps
+        if self.steps < chunk or self.steps % chunk:
+            raise ValueError(
+                f"steps ({self.steps}) must be a positive multiple of train.chunk_steps "
+                f"({chunk})"
+            )
+        for section in (self.sac, self.train, self.eval, self.log):
+            section.validate()
+
+
+# ---------------------------------------------------------------------------- parsing
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(key: str, kind: Any, value: Any) -> Any:
+    """``value`` (a string from the command line or a TOML value) as type ``kind``."""
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            if type(None) in args:
+                return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(key, inner[0], value)
+    if origin is tuple:
+        if isinstance(value, str):
+            text = value.strip().strip("[]()")
+            value = [v for v in text.replace(",", " ").split() if v]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key} expects a list, got {value!r}")
+        return tuple(_coerce(key, args[0], v) for v in value)
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(f"{key} expects true or false, got {value!r}")
+    if kind is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{key} expects an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        try:
+            as_float = float(str(value).replace("_", ""))
+        except ValueError:
+            raise ConfigError(f"{key} expects an integer, got {value!r}") from None
+        if not as_float.is_integer():
+            raise ConfigError(f"{key} expects an integer, got {value!r}")
+        return int(as_float)
+    if kind is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{key} expects a number, got {value!r}")
+        try:
+            return float(str(value).replace("_", "")) if isinstance(value, str) else float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key} expects a number, got {value!r}") from None
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} expects a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported type {kind}")
+
+
+def apply(config: Any, updates: dict[str, Any], prefix: str = "") -> Any:
+    """A copy of the dataclass ``config`` with dotted ``updates`` applied."""
+    hints = _hints(type(config))
+    nested: dict[str, dict[str, Any]] = {}
+    flat: dict[str, Any] = {}
+    for key, value in updates.items():
+        head, _, rest = key.partition(".")
+        if head not in hints:
+            known = ", ".join(f.name for f in dataclasses.fields(config))
+            raise ConfigError(f"unknown config key {prefix + key!r} (known: {known})")
+        is_section = dataclasses.is_dataclass(hints[head])
+        if is_section and rest:
+            nested.setdefault(head, {})[rest] = value
+        elif is_section and isinstance(value, dict):
+            nested.setdefault(head, {}).update(value)
+        elif is_section or rest:
+            raise ConfigError(f"config key {prefix + key!r} is a section, not a value")
+        else:
+            flat[head] = _coerce(prefix + key, hints[head], value)
+    for head, sub in nested.items():
+        flat[head] = apply(getattr(config, head), sub, prefix=f"{prefix}{head}.")
+    return dataclasses.replace(config, **flat)
+
+
+def parse_overrides(items: list[str]) -> dict[str, str]:
+    """``["sac.batch_size=256", ...]`` -> ``{"sac.batch_size": "256", ...}``."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"override {item!r} is not of the form section.key=value")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def preset_path(name_or_path: str) -> Path:
+    """A preset file: a path, or a name in ``configs/`` (``cartpole`` ->
+    ``configs/cartpole.toml``)."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    candidate = CONFIG_DIR / f"{name_or_path}.toml"
+    if candidate.is_file():
+        return candidate
+    known = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))) or "none"
+    raise ConfigError(f"no preset {name_or_path!r} (a file, or one of: {known})")
+
+
+def load_preset(path: Path) -> dict[str, Any]:
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: {err}") from None
+
+
+def resolve(
+    task: str,
+    reward: str = "gt",
+    preset: str | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> RunConfig:
+    """Defaults, then the preset (default: the one named after the task, if any), then
+    the overrides; validated."""
+    config = RunConfig(task=task, reward=reward)
+    if preset is None and (CONFIG_DIR / f"{task}.toml").is_file():
+        preset = task
+    if preset:
+        path = preset_path(preset)
+        config = apply(config, load_preset(path))
+        config = dataclasses.replace(config, task=task, reward=reward, preset=path.stem)
+    config = apply(config, overrides or {})
+    return validated(config)
+
+
+def validated(config: RunConfig) -> RunConfig:
+    try:
+        config.validate()
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    return config
+
+
+# ---------------------------------------------------------------------------- files
+def to_dict(config: Any) -> dict[str, Any]:
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def from_dict(data: dict[str, Any]) -> RunConfig:
+    return validated(apply(RunConfig(), data))
+
+
+def save(config: RunConfig, path: Path, extra: dict[str, Any] | None = None) -> None:
+    """Writes the resolved config (plus ``extra`` under ``"_about"``) as JSON. The
+    config holds no secrets: API keys live in the environment, never here."""
+    data = to_dict(config)
+    if extra:
+        data["_about"] = extra
+    path.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+
+
+def load(path: Path) -> RunConfig:
+    data = json.loads(path.read_text())
+    data.pop("_about", None)
+    return from_dict(data)
+
+
+def diff(a: RunConfig, b: RunConfig, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two configs."""
+    out = []
+    for f in dataclasses.fields(a):
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        if dataclasses.is_dataclass(va):
+            out += diff(va, vb, f"{prefix}{f.name}.")
+        elif va != vb:
+            out.append(f"{prefix}{f.name}")
+    return out
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """``{field: docstring}`` from the string literals under a dataclass's fields."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def describe(cls: type = RunConfig, prefix: str = "") -> list[str]:
+    """One line per configurable key with its default and docstring (for --help)."""
+    lines = []
+    docs = field_docs(cls)
+    defaults = cls()
+    for f in dataclasses.fields(cls):
+        value = getattr(defaults, f.name)
+        if dataclasses.is_dataclass(value):
+            lines += describe(type(value), f"{prefix}{f.name}.")
+        else:
+            lines.append(f"{prefix}{f.name} = {value!r}: {docs.get(f.name, '')}")
+    return lines

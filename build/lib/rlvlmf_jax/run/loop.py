@@ -1,0 +1,207 @@
+"""The host loop of a training run: compile once, then chunk, log, evaluate, save.
+
+Everything numerical happens inside the compiled chunk
+(:meth:`rlvlmf_jax.sac.training.Trainer.chunk`); this loop only moves a few scalars
+per chunk to the host, writes them, evaluates and checkpoints at chunk boundaries.
+
+Run directory::
+
+    RUN_DIR/
+      config.json          resolved RunConfig (+ "_about": task, versions, device)
+      metrics.jsonl        one record per chunk (train metrics, timings, evaluations)
+      tb/                  TensorBoard event files of the same records
+      checkpoints/<step>/  orbax checkpoints of the full TrainState (step = env steps)
+      summary.json         final evaluation, wall and compile times
+      eval/                written by `rlvlmf eval` (episodes.gif, learning_curve.png)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from rlvlmf_jax.run import config as cfg
+from rlvlmf_jax.run.checkpoint import Checkpointer
+from rlvlmf_jax.run.logger import MetricsLogger, summarize
+from rlvlmf_jax.sac.rollout import REWARD_SOURCES
+from rlvlmf_jax.sac.training import Trainer, TrainState
+
+EVAL_STREAM = 0x5EED_E7A1  # fold_in tag of the evaluation keys
+RESUMABLE = ("steps", "eval.", "log.")  # keys a resumed run may change
+
+
+@dataclasses.dataclass
+class RunResult:
+    run_dir: Path
+    state: TrainState
+    final_eval: dict[str, np.ndarray]  # [S] per metric
+    wall_s: float  # this call, compile included
+    compile_s: float
+    env_steps: int
+
+
+def make_trainer(config: cfg.RunConfig, task: Any | None = None) -> Trainer:
+    """The trainer of ``config``; without an explicit ``task``, trainers (and so their
+    compiled programs) are shared by runs of the same task and learner settings."""
+    if task is not None:
+        return Trainer(task, config.sac, config.train, REWARD_SOURCES[config.reward])
+    return _cached_trainer(config.task, config.reward, config.sac, config.train)
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_trainer(task_name: str, reward: str, sac, train) -> Trainer:
+    from rlvlmf_jax import envs
+
+    return Trainer(envs.make(task_name), sac, train, REWARD_SOURCES[reward])
+
+
+def eval_key(config: cfg.RunConfig, env_steps: int) -> jax.Array:
+    """Evaluation keys depend on the seed and the step only, never on the state."""
+    base = jax.random.fold_in(jax.random.PRNGKey(config.seed), EVAL_STREAM)
+    return jax.random.fold_in(base, env_steps)
+
+
+def abstract_state(trainer: Trainer, config: cfg.RunConfig) -> TrainState:
+    return jax.eval_shape(lambda k: trainer.init(k, config.seeds), jax.random.PRNGKey(config.seed))
+
+
+def _due(every: int, before: int, after: int, last: bool) -> bool:
+    return last or (every > 0 and after // every > before // every)
+
+
+def _about(trainer: Trainer) -> dict[str, Any]:
+    describe = getattr(trainer.task, "describe", None)
+    return {
+        "task": describe() if describe else {},
+        "device": jax.devices()[0].device_kind,
+        "jax": jax.__version__,
+        "argv": sys.argv,
+    }
+
+
+def _prepare_dir(run_dir: Path, config: cfg.RunConfig, resume: bool, trainer: Trainer):
+    path = run_dir / "config.json"
+    if resume:
+        saved = cfg.load(path)
+        changed = [k for k in cfg.diff(saved, config) if not k.startswith(RESUMABLE)]
+        if changed:
+            raise cfg.ConfigError(
+                f"--resume: the config differs from {path} in {', '.join(changed)}"
+            )
+    elif path.exists():
+        raise cfg.ConfigError(f"{run_dir} already holds a run; pass --resume to continue it")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg.save(config, path, _about(trainer))
+
+
+def train(
+    config: cfg.RunConfig,
+    run_dir: Path | str,
+    *,
+    resume: bool = False,
+    max_chunks: int | None = None,
+    task: Any | None = None,
+) -> RunResult:
+    """Trains ``config`` into ``run_dir``; with ``resume`` continues from its newest
+    checkpoint. ``max_chunks`` stops this call early (as if interrupted there);
+    ``task`` overrides the registry lookup of ``config.task``."""
+    t_start = time.perf_counter()
+    run_dir = Path(run_dir)
+    trainer = make_trainer(config, task)
+    _prepare_dir(run_dir, config, resume, trainer)
+    ckpt = Checkpointer(run_dir / "checkpoints", keep=config.log.keep_checkpoints)
+    start = ckpt.latest_step() if resume else None
+    if start is not None:
+        state, _ = ckpt.restore(start, abstract_state(trainer, config))
+    else:
+        state = trainer.init(jax.random.PRNGKey(config.seed), config.seeds)
+    env_steps = int(state.env_steps)
+    logger = MetricsLogger(run_dir, config.log.tensorboard, resume_step=env_steps if resume else None)
+
+    t0 = time.perf_counter()
+    chunk = trainer.compiled_chunk(state)
+    compile_s = time.perf_counter() - t0
+    evaluate = trainer.evaluate_jit
+    logger.log(env_steps, {}, {"time/compile_s": compile_s})
+
+    bar = _progress(config, env_steps)
+    final_eval: dict[str, np.ndarray] = {}
+    chunks_done = 0
+    try:
+        while env_steps < config.steps and (max_chunks is None or chunks_done < max_chunks):
+            t0 = time.perf_counter()
+            state, metrics = chunk(state)
+            metrics = jax.device_get(metrics)
+            dt = time.perf_counter() - t0
+            before, env_steps = env_steps, env_steps + config.train.chunk_steps
+            chunks_done += 1
+            last = env_steps >= config.steps
+            scalars = _timings(config, metrics, dt)
+            if _due(config.eval.every, before, env_steps, last):
+                t0 = time.perf_counter()
+                ev = evaluate(state.seeds.sac, eval_key(config, env_steps), config.eval.episodes)
+                metrics.update(jax.device_get(ev))
+                scalars["time/eval_s"] = time.perf_counter() - t0
+                final_eval = {k: v for k, v in metrics.items() if k.startswith("eval/")}
+            logger.log(env_steps, metrics, scalars)
+            if _due(config.log.checkpoint_every, before, env_steps, last):
+                ckpt.save(env_steps, state, {"chunks": int(state.chunks)})
+            _advance(bar, config.train.chunk_steps, metrics, scalars)
+    finally:
+        bar.close()
+        logger.close()
+        ckpt.close()
+    wall_s = time.perf_counter() - t_start
+    if env_steps >= config.steps:
+        _write_summary(run_dir, final_eval, wall_s, compile_s, env_steps)
+    return RunResult(run_dir, state, final_eval, wall_s, compile_s, env_steps)
+
+
+def _timings(config: cfg.RunConfig, metrics: dict, dt: float) -> dict[str, float]:
+    seeds, steps = config.seeds, config.train.chunk_steps
+    updates = float(np.nanmean(metrics.get("train/updates", np.zeros(1))))
+    return {
+        "time/chunk_s": dt,
+        "time/env_steps_per_s": seeds * steps / dt,  # all seeds together
+        "time/updates_per_s": seeds * updates / dt,
+    }
+
+
+def _progress(config: cfg.RunConfig, initial: int):
+    from tqdm.auto import tqdm
+
+    return tqdm(
+        total=config.steps,
+        initial=initial,
+        unit="step",
+        unit_scale=True,
+        desc=f"{config.task} {config.reward} x{config.seeds}",
+        disable=not config.log.progress,
+        dynamic_ncols=True,
+    )
+
+
+def _advance(bar, steps: int, metrics: dict, scalars: dict) -> None:
+    post = {"sps": f"{scalars['time/env_steps_per_s']:.0f}"}
+    for key, short in (("train/episode_return", "ret"), ("eval/success_rate", "succ")):
+        if key in metrics:
+            mean, _, _ = summarize(metrics[key])
+            post[short] = f"{mean:.3g}"
+    bar.set_postfix(post, refresh=False)
+    bar.update(steps)
+
+
+def _write_summary(run_dir: Path, final_eval: dict, wall_s: float, compile_s: float, steps: int):
+    out: dict[str, Any] = {"env_steps": steps, "wall_s": wall_s, "compile_s": compile_s}
+    for key, values in final_eval.items():
+        mean, stderr, per_seed = summarize(values)
+        out[key] = {"mean": mean, "stderr": stderr, "per_seed": per_seed}
+    (run_dir / "summary.json").write_text(json.dumps(out, indent=2) + "\n")

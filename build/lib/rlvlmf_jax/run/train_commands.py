@@ -1,0 +1,210 @@
+"""``rlvlmf train`` and ``rlvlmf eval``.
+
+::
+
+    rlvlmf train TASK [--reward gt|sparse] [--seeds N] [--steps N] [--config PRESET]
+                 [--out RUN_DIR] [--resume RUN_DIR] [section.key=value ...]
+    rlvlmf eval RUN_DIR [--episodes N] [--no-gif] [--gif-episodes N] [--size PX]
+
+Overrides may come before or after the options (``sac.batch_size=256
+train.num_envs=64``); ``rlvlmf train --list-config`` prints every key with its default
+and meaning.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from rlvlmf_jax.run import config as cfg
+
+_EXAMPLES = """\
+examples:
+  rlvlmf train cartpole --reward gt --seeds 8 --steps 200000
+  rlvlmf train cartpole --config configs/cartpole_fast.toml sac.batch_size=256
+  rlvlmf train --resume runs/cartpole-gt-20250101-120000
+  rlvlmf eval runs/cartpole-gt-20250101-120000
+"""
+
+
+class _IntermixedParser(argparse.ArgumentParser):
+    """Lets ``key=value`` overrides and options come in any order."""
+
+    _inner = False
+
+    def parse_known_args(self, args=None, namespace=None):
+        if self._inner:
+            return super().parse_known_args(args, namespace)
+        self._inner = True
+        try:
+            return self.parse_known_intermixed_args(args, namespace)
+        finally:
+            self._inner = False
+
+
+def _add_parser(subparsers, name: str, **kwargs) -> argparse.ArgumentParser:
+    default_class = getattr(subparsers, "_parser_class", None)
+    if default_class is not None:
+        subparsers._parser_class = _IntermixedParser
+    try:
+        return subparsers.add_parser(name, **kwargs)
+    finally:
+        if default_class is not None:
+            subparsers._parser_class = default_class
+
+
+def register(subparsers) -> None:
+    p = _add_parser(
+        subparsers,
+        "train",
+        help="train SAC on a task (GT dense or sparse reward)",
+        description="Train SAC on a task; several seeds run as one vmapped program.",
+        epilog=_EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("task", nargs="?", help="task name (see `rlvlmf tasks`)")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
+    p.add_argument("--reward", choices=cfg.REWARDS, help="reward source (default gt)")
+    p.add_argument("--seeds", type=int, help="independent runs trained together")
+    p.add_argument("--steps", type=int, help="environment steps per seed")
+    p.add_argument("--config", metavar="PRESET", help="preset name in configs/ or TOML path")
+    p.add_argument("--out", metavar="RUN_DIR", help="run directory (default runs/TASK-...)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
+    p.add_argument("--list-config", action="store_true", help="print every config key")
+    p.set_defaults(func=_train)
+
+    e = _add_parser(
+        subparsers,
+        "eval",
+        help="evaluate a run: results, episode GIF, learning curve",
+        description="Evaluate a run's newest checkpoint with the deterministic policy.",
+    )
+    e.add_argument("run_dir", metavar="RUN_DIR")
+    e.add_argument("--episodes", type=int, help="episodes per seed (default: the run's)")
+    e.add_argument("--no-gif", action="store_true", help="skip the episode GIF")
+    e.add_argument("--gif-episodes", type=int, default=4, help="episodes in the GIF")
+    e.add_argument("--seed-index", type=int, default=0, help="seed drawn in the GIF")
+    e.add_argument("--size", type=int, help="GIF frame side in pixels")
+    e.set_defaults(func=_eval)
+
+
+def _split_words(args) -> tuple[str | None, list[str]]:
+    words = ([args.task] if args.task else []) + list(args.overrides)
+    task = None
+    if words and "=" not in words[0]:
+        task = words.pop(0)
+    stray = [w for w in words if "=" not in w]
+    if stray:
+        raise cfg.ConfigError(f"expected KEY=VALUE overrides, got {' '.join(stray)!r}")
+    return task, words
+
+
+def _config_from_args(args, task: str | None, words: list[str], base: cfg.RunConfig | None):
+    """The run's config: ``base`` (a resumed run's own) unless anything else is given."""
+    overrides = cfg.parse_overrides(words)
+    if args.seeds is not None:
+        overrides["seeds"] = args.seeds
+    if args.steps is not None:
+        overrides["steps"] = args.steps
+    if base is None:
+        return cfg.resolve(task, args.reward or "gt", args.config, overrides)
+    if not (task or args.config or args.reward):
+        return cfg.validated(cfg.apply(base, overrides))
+    preset = args.config or base.preset or None
+    return cfg.resolve(task or base.task, args.reward or base.reward, preset, overrides)
+
+
+def _train(args) -> int:
+    from rlvlmf_jax.cli import UsageError
+
+    if args.list_config:
+        print("\n".join(cfg.describe()))
+        return 0
+    try:
+        task, words = _split_words(args)
+        if args.resume:
+            run_dir = Path(args.resume)
+            if not (run_dir / "config.json").is_file():
+                raise cfg.ConfigError(f"--resume: {run_dir} holds no run (no config.json)")
+            base = cfg.load(run_dir / "config.json")
+            config = _config_from_args(args, task, words, base)
+        else:
+            if task is None:
+                raise cfg.ConfigError("missing TASK (or --resume RUN_DIR)")
+            _check_task(task)
+            config = _config_from_args(args, task, words, None)
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            run_dir = Path(args.out or f"runs/{task}-{config.reward}-{stamp}")
+    except cfg.ConfigError as err:
+        raise UsageError(str(err)) from None
+
+    from rlvlmf_jax.run import loop
+
+    enable_compile_cache()
+    try:
+        result = loop.train(config, run_dir, resume=bool(args.resume))
+    except cfg.ConfigError as err:
+        raise UsageError(str(err)) from None
+    print(f"run directory: {run_dir}")
+    print(
+        f"{result.env_steps} env steps per seed x {config.seeds} seeds in "
+        f"{result.wall_s:.1f} s (compile {result.compile_s:.1f} s)"
+    )
+    from rlvlmf_jax.run.logger import summarize
+
+    for key, values in sorted(result.final_eval.items()):
+        mean, stderr, _ = summarize(values)
+        print(f"{key}: {mean:.4g} ± {stderr:.2g}")
+    return 0
+
+
+def enable_compile_cache() -> None:
+    """Keeps compiled XLA programs in ``~/.cache/rlvlmf-jax/xla`` so that a second run
+    of the same configuration (a resumed one, say) skips most of the compile time.
+    ``JAX_COMPILATION_CACHE_DIR`` picks another place; ``RLVLMF_COMPILE_CACHE=0``
+    turns it off."""
+    if os.environ.get("RLVLMF_COMPILE_CACHE", "1") == "0":
+        return
+    import jax
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
+        return
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    jax.config.update("jax_compilation_cache_dir", str(root / "rlvlmf-jax" / "xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _check_task(task: str) -> None:
+    from rlvlmf_jax import envs
+
+    if task not in envs.names():
+        raise cfg.ConfigError(f"unknown task {task!r}; known tasks: {', '.join(envs.names())}")
+
+
+def _eval(args) -> int:
+    from rlvlmf_jax.cli import UsageError
+    from rlvlmf_jax.run import evaluate
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise UsageError(f"{run_dir} holds no run (no config.json)")
+    enable_compile_cache()
+    try:
+        results, problems = evaluate.run_eval(
+            run_dir,
+            episodes=args.episodes,
+            gif=not args.no_gif,
+            gif_episodes=args.gif_episodes,
+            seed_index=args.seed_index,
+            size=args.size,
+        )
+    except cfg.ConfigError as err:
+        raise UsageError(str(err)) from None
+    print(evaluate.format_results(results))
+    print(f"wrote {run_dir / 'eval'}")
+    for problem in problems:
+        print(f"rlvlmf eval: {problem}", file=sys.stderr)
+    return 1 if problems else 0

@@ -1,0 +1,94 @@
+"""SAC networks: a tanh-Gaussian actor and twin Q critics, as in PEBBLE's SAC.
+
+* :class:`Actor` maps an observation to the mean and log standard deviation of a
+  Gaussian over pre-squash actions; the log-std passes through ``tanh`` and is
+  rescaled into ``[log_std_min, log_std_max]`` (the authors' bounded log-std).
+* :class:`TwinCritic` holds two independent MLPs ``Q_i(s, a)`` as one ``nn.vmap``-ed
+  module, so both critics run as a single batched matrix product.
+* :func:`squash` turns Gaussian noise into a tanh-squashed action and its exact
+  log-density (change of variables), numerically stable for large pre-activations.
+
+Kernels use orthogonal initialisation and zero biases, as the authors' ``weight_init``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+class MLP(nn.Module):
+    """ReLU MLP: ``len(hidden)`` hidden layers, then a linear layer of ``out`` units."""
+
+    hidden: Sequence[int]
+    out: int
+    dtype: Any = jnp.float32  # compute dtype; params stay float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:  # [..., d_in] -> [..., out] float32
+        init = nn.initializers.orthogonal()
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width, kernel_init=init, dtype=self.dtype)(x))
+        return nn.Dense(self.out, kernel_init=init, dtype=self.dtype)(x).astype(jnp.float32)
+
+
+class Actor(nn.Module):
+    """Diagonal Gaussian policy head (before the tanh squash)."""
+
+    hidden: Sequence[int]
+    action_size: int
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``obs [..., O]`` -> ``(mean [..., A], log_std [..., A])``."""
+        out = MLP(self.hidden, 2 * self.action_size, self.dtype)(obs)
+        mean, raw = jnp.split(out, 2, axis=-1)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (
+            jnp.tanh(raw) + 1.0
+        )
+        return mean, log_std
+
+
+class TwinCritic(nn.Module):
+    """``num_critics`` independent Q networks evaluated together."""
+
+    hidden: Sequence[int]
+    num_critics: int = 2
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """``obs [..., O]``, ``action [..., A]`` -> ``q [num_critics, ...]``."""
+        x = jnp.concatenate([obs, action], axis=-1)
+        ensemble = nn.vmap(
+            MLP,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_critics,
+        )
+        return ensemble(self.hidden, 1, self.dtype)(x)[..., 0]
+
+
+def squash(mean: jax.Array, log_std: jax.Array, noise: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised tanh-Gaussian sample and its log-density.
+
+    ``u = mean + exp(log_std) * noise``, ``a = tanh(u)``, and
+    ``log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log(1 - tanh(u_i)^2)]`` with
+    ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` (SAC paper, appendix C).
+    Shapes: ``[..., A]`` in, ``(action [..., A], log_prob [...])`` out.
+    """
+    u = mean + jnp.exp(log_std) * noise
+    gaussian = -0.5 * jnp.square(noise) - log_std - 0.5 * _LOG_2PI
+    log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    return jnp.tanh(u), jnp.sum(gaussian - log_det, axis=-1)
