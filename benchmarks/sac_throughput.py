@@ -149,7 +149,7 @@ def main(argv=None) -> int:
     if args.quick:
         overrides = {"sac.actor_hidden": "64,64", "sac.critic_hidden": "64,64",
                      "sac.batch_size": 64, **overrides}
-        args.envs, args.utd, args.seeds = "1,8", "1,0.25", "1,4"
+        args.envs, args.utd, args.seeds = "8", "0.5", "1,4"
         args.chunk_steps, args.chunks = 64, 2
         if args.e2e:
             args.steps, args.seeds = 4000, "1,2"

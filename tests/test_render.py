@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from rlvlmf_jax.render import Image, RenderConfig, Renderer
+from rlvlmf_jax.render import RenderConfig, Renderer
 
 CARTPOLE = """
 <mujoco>

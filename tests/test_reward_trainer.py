@@ -12,7 +12,11 @@ from rlvlmf_jax.reward import (EQUAL, NO_PREFERENCE, PreferenceBatch, RewardCNN,
                                score_regression_loss, trainer, update)
 
 SIDE, M, B = 48, 2, 8  # two members keep compiles short; fit default is 3
-TINY = RewardCNN(channels=(4, 4, 4, 4))
+# Unit tests use the cheapest-to-compile variant (native conv, vmapped members); the
+# CPU defaults (im2col, unrolled members) are checked equal in test_reward_networks and
+# run end to end in test_reward_learning.
+TINY = RewardCNN(channels=(4, 4, 4, 4), conv_impl="xla")
+MODE = "vmap"
 
 
 def _images(rng, *shape):
@@ -22,7 +26,7 @@ def _images(rng, *shape):
 @pytest.fixture(scope="module")
 def state():
     return create_reward_state(jax.random.key(0), (SIDE, SIDE, 3), network=TINY, n_members=M,
-                               learning_rate=1e-2)
+                               learning_rate=1e-2, member_mode=MODE)
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +96,7 @@ def test_equal_label_trains_towards_one_half(state, step):
     batch = _per_member_batch(rng)
 
     def prob(s):  # each member's P[sigma^1 > sigma^0] on its own pairs, [M, B]
-        r = lambda f: apply_ensemble(s.net, s.params, f[:, :, 0], per_member=True)  # noqa: E731
+        r = lambda f: apply_ensemble(s.net, s.params, f[:, :, 0], True, MODE)  # noqa: E731
         return jax.nn.sigmoid(r(batch.frames_1) - r(batch.frames_0))
 
     s = state
@@ -147,7 +151,7 @@ def test_score_regression_reduces_mse():
     score = rng.uniform(size=n).astype(np.float32)
     frames[:] = (score * 255).astype(np.uint8)[:, None, None, None]  # brightness = score
     s = create_reward_state(jax.random.key(1), (SIDE, SIDE, 3), network=TINY, n_members=M,
-                            learning_rate=1e-2)
+                            learning_rate=1e-2, member_mode=MODE)
     data = make_score_dataset(frames, score, capacity=64)
     mse = lambda st: float(score_regression_loss(predict(st, frames).mean(0), score,  # noqa: E731
                                                  np.ones(n, bool)))

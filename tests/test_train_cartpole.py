@@ -11,6 +11,7 @@ shared 2-core CPU: see docs/training.md (about 2-3 minutes wall, compile include
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,10 +20,13 @@ from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop
 
 
+PRESET = Path(__file__).resolve().parents[1] / "configs" / "cartpole_cpu.toml"
+
+
 @pytest.mark.slow
 def test_cartpole_gt_reward_reaches_success(tmp_path):
     config = cfg.resolve(
-        "cartpole", "gt", preset="cartpole_cpu",
+        "cartpole", "gt", preset=str(PRESET),
         overrides={"seeds": 2, "log.progress": "false", "log.tensorboard": "false"},
     )
     t0 = time.perf_counter()

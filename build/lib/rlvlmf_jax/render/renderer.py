@@ -67,6 +67,10 @@ class RenderConfig:
     shadow_eps: float = 1e-3
     """Shadow rays start this far (world units) off the surface along the normal, so a
     surface does not shadow itself through float32 round-off."""
+    unroll: bool | None = None
+    """Ray-cast driver (``intersect``): True unrolls the geoms into one fused kernel
+    (fast on GPU, slow to compile on CPU), False tests geoms of a type together
+    (compiles in seconds); None picks True on GPU/TPU and False on CPU."""
 
     def __post_init__(self):
         if self.width <= 0 or self.height <= 0:
@@ -108,7 +112,8 @@ class Renderer:
         self.camera_id = camera_lib.camera_id(mj_model, cfg.camera)
         self.geomgroup = tuple(g not in cfg.hidden_groups for g in range(mujoco.mjNGROUP))
         colors = shading.geom_colors(mj_model, cfg.background)
-        self._scene = intersect.Scene(mj_model, self.geomgroup, colors)
+        unroll = jax.default_backend() != "cpu" if cfg.unroll is None else cfg.unroll
+        self._scene = intersect.Scene(mj_model, self.geomgroup, colors, unroll)
         self._local_dirs = camera_lib.camera_frame_directions(
             cfg.width, cfg.height, float(mj_model.cam_fovy[self.camera_id])
         )

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple, Sequence
 
 import flax.linen as nn
@@ -63,6 +64,16 @@ class ScoreDataset(NamedTuple):
     count: jax.Array  # int32 []: number of filled rows
 
 
+_init_jit = jax.jit(init_ensemble, static_argnums=(0, 2, 3))
+
+
+@functools.lru_cache(maxsize=None)
+def _adam(learning_rate: float) -> optax.GradientTransformation:
+    """One Adam object per learning rate: states built alike share compiled programs (the
+    optimizer is a static field, so a fresh ``optax.adam`` would force a recompile)."""
+    return optax.adam(learning_rate)
+
+
 def create_reward_state(key: jax.Array, image_shape: Sequence[int], *,
                         network: str | nn.Module = "cnn", n_members: int = 3,
                         learning_rate: float = 3e-4,
@@ -75,9 +86,9 @@ def create_reward_state(key: jax.Array, image_shape: Sequence[int], *,
     ``member_mode``: ``"vmap"`` or ``"unroll"`` (default: :func:`default_member_mode`).
     """
     net = make_network(network) if isinstance(network, str) else network
-    params = init_ensemble(net, key, n_members, image_shape)
-    tx = optimizer if optimizer is not None else optax.adam(learning_rate)
-    return RewardState(params=params, opt_state=tx.init(params),
+    params = _init_jit(net, key, n_members, tuple(image_shape))
+    tx = optimizer if optimizer is not None else _adam(float(learning_rate))
+    return RewardState(params=params, opt_state=jax.jit(tx.init)(params),
                        step=jnp.zeros((), jnp.int32), net=net, tx=tx,
                        member_mode=member_mode or default_member_mode())
 
@@ -197,7 +208,7 @@ def fit_loop(state: RewardState, dataset: PreferenceDataset | ScoreDataset, key:
     def cond(c):
         _, _, epoch, acc, _ = c
         keep = (epoch < max_epochs) & (usable.sum() > 0)
-        return keep & ~(stop_on_acc & (acc > acc_threshold))
+        return keep & ~(stop_on_acc & (epoch > 0) & (acc > acc_threshold))
 
     def body(c):
         state, key, epoch, _, _ = c
