@@ -44,6 +44,24 @@ from rlvlmf_jax.run import config as cfg
 _TASK_KEYS = ("steps", "truncation", "progress", "success")
 
 
+def _shim_jax_for_brax() -> None:
+    """brax 0.14.2 calls ``jax.device_put_replicated``, which newer jax removed; put
+    back the one-line equivalent (stack a copy per device, shard the leading axis)."""
+    try:
+        jax.device_put_replicated  # noqa: B018
+        return
+    except AttributeError:
+        pass
+
+    def device_put_replicated(x, devices):
+        mesh = jax.sharding.Mesh(np.array(devices), ("d",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("d"))
+        stack = lambda a: jnp.stack([jnp.asarray(a)] * len(devices))
+        return jax.device_put(jax.tree.map(stack, x), sharding)
+
+    jax.device_put_replicated = device_put_replicated
+
+
 class BraxView(Env):
     """A task without its own time limit, for brax's training wrappers."""
 
@@ -110,6 +128,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
     p.add_argument("--out", help="write JSON results here")
     args = p.parse_args(argv)
+    _shim_jax_for_brax()
 
     from rlvlmf_jax import envs
 
@@ -118,7 +137,8 @@ def main(argv=None) -> int:
         args.steps, args.num_evals = 4000, 2
         overrides = {"sac.actor_hidden": "64,64", "sac.critic_hidden": "64,64",
                      "sac.batch_size": 64, "train.num_envs": 8}
-    config = cfg.resolve(args.task, "gt", args.preset, {**overrides, "steps": args.steps})
+    overrides.update({"steps": args.steps, "train.chunk_steps": args.steps})  # no chunks here
+    config = cfg.resolve(args.task, "gt", args.preset, overrides)
     num_envs = args.num_envs or config.train.num_envs
     utd = config.train.updates_per_step
     task = envs.make(args.task)

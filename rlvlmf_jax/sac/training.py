@@ -247,10 +247,13 @@ class Trainer:
         """Acts in and steps one seed's environments (random actions while ``warm``)."""
         obs = seed.env.obs
         shape = obs.shape[:-1] + (self.task.action_size,)
-        action = jax.lax.cond(
+        # A select, not a cond: the actor on N observations is cheap, and a GPU cond
+        # costs a device-to-host sync of its predicate every iteration.
+        k_random, k_policy = jax.random.split(key)
+        action = jnp.where(
             warm,
-            lambda: jax.random.uniform(key, shape, minval=-1.0, maxval=1.0),
-            lambda: learner.sample_action(seed.sac, obs, key),
+            jax.random.uniform(k_random, shape, minval=-1.0, maxval=1.0),
+            learner.sample_action(seed.sac, obs, k_policy),
         )
         env, trans = rollout.env_step(
             self.task, self.reward_fn, seed.reward_params, seed.env, action
