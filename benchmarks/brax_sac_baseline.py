@@ -175,7 +175,7 @@ def main(argv=None) -> int:
         now = time.perf_counter()
         curve.append({"step": int(step), "eval/episode_reward":
                       float(metrics.get("eval/episode_reward", np.nan)),
-                      "seconds": now - t_last[0]})
+                      "elapsed_s": round(now - t_last[0], 1)})
         print(json.dumps(curve[-1]), flush=True)
 
     print(json.dumps({"device": jax.devices()[0].device_kind, "jax": jax.__version__,

@@ -12,6 +12,8 @@ from rlvlmf_jax.sac import learner
 
 OBS, ACT, B = 3, 2, 5
 CFG = SACConfig(actor_hidden=(4, 4), critic_hidden=(6,), batch_size=B, discount=0.9)
+INIT = jax.jit(learner.init, static_argnums=(1, 2, 3))
+UPDATE = jax.jit(learner.update)
 
 
 def _layers(params):
@@ -55,7 +57,7 @@ def np_critics(params, obs, action):
 @pytest.fixture(scope="module")
 def setup():
     key = jax.random.PRNGKey(0)
-    state = learner.init(key, OBS, ACT, CFG)
+    state = INIT(key, OBS, ACT, CFG)
     # Targets different from the online critics, so the test tells them apart.
     target = jax.tree.map(lambda x: x * 0.5 + 0.1, state.critic_params)
     state = state.replace(target_critic_params=target, log_alpha=jnp.log(0.3))
@@ -124,19 +126,22 @@ def test_temperature_loss_gradient_sign():
     assert g_low < 0 < g_high  # descent raises alpha when entropy is too low
 
 
-@pytest.mark.parametrize("target_entropy, grows", [(10.0, True), (-100.0, False)])
-def test_update_moves_temperature_towards_target(setup, target_entropy, grows):
+def test_update_moves_temperature_towards_target_entropy(setup):
     state, batch, _ = setup
-    cfg = CFG.__class__(**{**CFG.__dict__, "target_entropy": target_entropy})
-    s = learner.init(jax.random.PRNGKey(3), OBS, ACT, cfg)
-    new, metrics = jax.jit(learner.update)(s, batch)
-    assert (float(new.alpha) > float(s.alpha)) == grows
+    new, metrics = UPDATE(state, batch)
+    entropy = float(metrics["actor/entropy"])  # -mean log pi of this update's actions
+    grows = entropy < state.target_entropy  # = -|A| = -2
+    assert float(new.alpha) != float(state.alpha)
+    assert (float(new.alpha) > float(state.alpha)) == grows
     assert np.isclose(float(metrics["alpha/value"]), float(new.alpha))
+    # Adam's first step moves log alpha by about lr against the gradient's sign.
+    step = float(new.log_alpha - state.log_alpha)
+    np.testing.assert_allclose(abs(step), CFG.alpha_lr, rtol=1e-2)
 
 
 def test_target_update_is_polyak_every_period(setup):
     state, batch, _ = setup
-    update = jax.jit(learner.update)
+    update = UPDATE
     s1, _ = update(state, batch)  # step 0: targets move
     expected = jax.tree.map(
         lambda t, o: (1 - CFG.tau) * f64(t) + CFG.tau * f64(o),
@@ -153,9 +158,18 @@ def test_target_update_is_polyak_every_period(setup):
 
 def test_update_reduces_critic_loss_on_fixed_batch(setup):
     state, batch, _ = setup
-    update = jax.jit(learner.update)
+    update = UPDATE
     s, first = update(state, batch)
     for _ in range(50):
         s, m = update(s, batch)
     assert float(m["critic/loss"]) < float(first["critic/loss"])
     assert set(m) >= {"critic/loss", "actor/loss", "alpha/value", "alpha/loss", "actor/entropy"}
+
+
+def test_bfloat16_compute_keeps_float32_params(setup):
+    _, batch, _ = setup
+    cfg = CFG.__class__(**{**CFG.__dict__, "compute_dtype": "bfloat16"})
+    s = INIT(jax.random.PRNGKey(4), OBS, ACT, cfg)
+    new, metrics = UPDATE(s, batch)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new.critic_params))
+    assert all(np.isfinite(float(v)) for v in metrics.values())

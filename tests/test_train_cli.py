@@ -12,15 +12,18 @@ from rlvlmf_jax.sac import probes
 
 probes.register()
 
+# The same learner and schedule as test_train_resume.py, so that in one pytest
+# process both share one trainer and its compiled programs.
 TINY = [
     "sac.actor_hidden=8,8",
     "sac.critic_hidden=[8, 8]",
     "sac.batch_size=16",
     "train.num_envs=4",
+    "train.updates_per_step=0.5",
     "train.learning_starts=40",
-    "train.buffer_capacity=200",
+    "train.buffer_capacity=100",
     "train.chunk_steps=40",
-    "eval.episodes=2",
+    "eval.episodes=3",
     "log.progress=false",
 ]
 
@@ -29,7 +32,7 @@ TINY = [
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("cli") / "run"
     # Overrides on both sides of the options.
-    argv = ["train", "probe-point", TINY[0], "--reward", "sparse", "--seeds", "2",
+    argv = ["train", "probe-point-wall", TINY[0], "--reward", "sparse", "--seeds", "2",
             "--steps", "80", "--out", str(out), *TINY[1:]]
     assert cli.main(argv) == 0
     return out

@@ -34,7 +34,7 @@ OVERRIDES = {
 
 
 def _config(**extra):
-    return cfg.resolve("probe-point-wall", "gt", overrides={**OVERRIDES, **extra})
+    return cfg.resolve("probe-point-wall", "sparse", overrides={**OVERRIDES, **extra})
 
 
 def _train_records(run_dir):
