@@ -157,6 +157,9 @@ def main(argv=None) -> int:
     overrides.setdefault("log.progress", "false")
     if args.e2e:
         overrides["steps"] = args.steps
+        # One checkpoint (the final one), as a run would end; a full-state save every
+        # 50k steps (replay buffers included) would time the disk, not the learner.
+        overrides.setdefault("log.checkpoint_every", 0)
     base = cfg.resolve(args.task, "gt", args.preset, overrides)
 
     info = {**device_info(), "mode": "e2e" if args.e2e else "grid", "task": args.task,

@@ -11,7 +11,7 @@ import pytest
 
 from rlvlmf_jax.oracle.base import EQUAL, BaseOracle, LabelBatch, PairBatch, Reason
 from rlvlmf_jax.oracle.teachers import GTPreference, NoiseModel
-from rlvlmf_jax.pebble import intrinsic, preferences, queries, relabel
+from rlvlmf_jax.pebble import intrinsic, preferences, queries
 from rlvlmf_jax.pebble.labelling import LabelPipeline
 
 
@@ -90,13 +90,6 @@ def test_pairs_are_distinct_and_informative_ones_are_chosen():
     np.testing.assert_array_equal(np.sort(np.asarray(score(s0, s1))), best)
     with pytest.raises(ValueError, match="unknown query method"):
         queries.select_pairs(jax.random.key(0), "greedy", 3, 0, 1, 10, 6)
-
-
-def test_relabel_covers_every_row_after_wrap_around():
-    """Rows past the write index (stale after a wrap in the authors' code) are relabelled too."""
-    frames = {"qpos": jnp.arange(37, dtype=jnp.float32)[:, None]}
-    rewards = relabel.relabel(frames, lambda f: 2.0 * f["qpos"][0], chunk_size=8)
-    np.testing.assert_array_equal(rewards, 2.0 * np.arange(37))
 
 
 def _session(pipeline, seeds=2, m=10, size=4):

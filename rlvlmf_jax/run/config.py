@@ -252,7 +252,10 @@ def resolve(
         preset = task
     if preset:
         path = preset_path(preset)
-        config = apply(config, load_preset(path))
+        try:
+            config = apply(config, load_preset(path))
+        except ConfigError as err:
+            raise ConfigError(f"{path}: {err}") from None
         config = dataclasses.replace(config, task=task, reward=reward, preset=path.stem)
     config = apply(config, overrides or {})
     return validated(config)

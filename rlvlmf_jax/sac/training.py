@@ -1,8 +1,9 @@
 """The compiled training chunk: K iterations of (act, step, store, update) per call.
 
-One *iteration* steps the ``num_envs`` environments of every seed once (vmapped over
-seeds and environments), resets the finished ones, writes the ``num_envs``
-transitions into each seed's replay buffer and then makes
+One *iteration* resets the environments that finished in the previous iteration,
+steps the ``num_envs`` environments of every seed once (vmapped over seeds and
+environments), writes the ``num_envs`` transitions into each seed's replay buffer
+(a terminal transition keeps its true ``next_obs``) and then makes
 ``num_envs * updates_per_step`` sequential SAC updates per seed (vmapped over seeds).
 ``updates_per_step`` is therefore gradient updates per environment step, the same
 ratio whatever ``num_envs``: 1M environment steps at ``updates_per_step = 1`` are 1M
@@ -133,6 +134,7 @@ class Trainer:
         self.config = train_config
         self.reward_fn = reward_fn
         self.reward_init = reward_init or (lambda key: ())
+        self._init_jit = jax.jit(self._init, static_argnums=1)
         self._chunk_jit = jax.jit(self.chunk, donate_argnums=0)
         self._compiled: dict[Any, Any] = {}
         self.evaluate_jit = jax.jit(self.evaluate, static_argnums=2)
@@ -152,7 +154,7 @@ class Trainer:
 
         Built under ``jit`` so that every leaf is its own buffer (the chunk donates
         them all)."""
-        return jax.jit(self._init, static_argnums=1)(key, num_seeds)
+        return self._init_jit(key, num_seeds)
 
     def _init(self, key: jax.Array, num_seeds: int) -> TrainState:
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num_seeds))
@@ -202,15 +204,16 @@ class Trainer:
     def _iteration(self, state: TrainState, _):
         cfg = self.config
         keys = jax.vmap(lambda k: jax.random.split(k, 4))(state.seeds.key)  # [S, 4, 2]
-        seeds = self._reset_finished(state.seeds.replace(key=keys[:, 0]), keys[:, 1])
+        k_next, k_reset, k_act, k_update = (keys[:, i] for i in range(4))
+        seeds = self._reset_finished(state.seeds.replace(key=k_next), k_reset)
         warm = state.env_steps < cfg.learning_starts
-        seeds, trans, ep = jax.vmap(self._act, in_axes=(0, 0, None))(seeds, keys[:, 2], warm)
+        seeds, trans, ep = jax.vmap(self._act, in_axes=(0, 0, None))(seeds, k_act, warm)
         done = (trans.terminated + trans.truncated) > 0  # [S, N]
         seeds = seeds.replace(done=done, replay=jax.vmap(replay.add)(seeds.replay, trans))
         iteration = state.env_steps // cfg.num_envs
         do_update = ~warm & (iteration % cfg.update_every == 0)
         sac, metrics = jax.lax.cond(
-            do_update, self._updates, self._no_updates, seeds.sac, seeds.replay, keys[:, 3]
+            do_update, self._updates, self._no_updates, seeds.sac, seeds.replay, k_update
         )
         out = {
             **metrics,
