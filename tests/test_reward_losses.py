@@ -94,8 +94,8 @@ def test_integer_labels_work():
 
 
 def _tiny_net_value_and_grad(images):
-    net = RewardCNN(channels=(4, 4, 4, 4))
-    params = net.init(jax.random.key(0), images[:1])["params"]
+    net = RewardCNN(channels=(4, 4, 4, 4), conv_impl="xla")  # cheapest to compile
+    params = jax.jit(net.init)(jax.random.key(0), images[:1])["params"]
 
     def loss(p, f0, f1, label, mask):
         return bradley_terry_loss(net.apply({"params": p}, f0), net.apply({"params": p}, f1),

@@ -144,6 +144,35 @@ def test_fit_compiles_once_and_follows_the_schedule(state):
     assert trainer._fit_jit._cache_size() - compiled == 1
 
 
+def test_fit_vmaps_over_seeds_inside_jit(state):
+    """The PEBBLE loop vmaps ``fit_loop`` over independent seeds inside its compiled chunk."""
+    rng = np.random.default_rng(8)
+    cap, bs = 24, 8
+    other = create_reward_state(jax.random.key(9), (SIDE, SIDE, 3), network=TINY, n_members=M,
+                                learning_rate=1e-2, member_mode=MODE)
+    datasets = [make_preference_dataset(_images(rng, cap, 1), _images(rng, cap, 1),
+                                        rng.integers(0, 2, cap).astype(np.float32))
+                for _ in range(2)]
+    datasets[1] = datasets[1]._replace(count=jnp.asarray(13, jnp.int32))
+    stack = lambda *xs: jnp.stack(xs)  # noqa: E731
+    states = jax.tree_util.tree_map(stack, state, other)
+    data = jax.tree_util.tree_map(stack, *datasets)
+    keys = jax.random.split(jax.random.key(3), 2)
+
+    @jax.jit
+    def chunk(states, data, keys):
+        return jax.vmap(lambda s, d, k: trainer.fit_loop(s, d, k, jnp.int32(2), jnp.float32(2.0),
+                                                         bs))(states, data, keys)
+
+    new, m = chunk(states, data, keys)
+    np.testing.assert_array_equal(np.asarray(m["reward/updates"]), [2 * 3, 2 * 2])
+    for i, (s, d) in enumerate(zip((state, other), datasets)):
+        ref, _ = fit(s, d, keys[i], batch_size=bs, max_epochs=2, acc_threshold=2.0)
+        jax.tree_util.tree_map(
+            lambda a, b: np.testing.assert_allclose(a[i], b, rtol=1e-4, atol=1e-6),
+            new.params, ref.params)
+
+
 def test_score_regression_reduces_mse():
     rng = np.random.default_rng(7)
     n = 48
@@ -156,6 +185,7 @@ def test_score_regression_reduces_mse():
     mse = lambda st: float(score_regression_loss(predict(st, frames).mean(0), score,  # noqa: E731
                                                  np.ones(n, bool)))
     before = mse(s)
-    s, m = fit(s, data, jax.random.key(2), batch_size=16, max_epochs=30)
-    assert int(m["reward/epochs"]) == 30 and int(m["reward/n_labels"]) == n
+    s, m = fit(s, data, jax.random.key(2), batch_size=16, max_epochs=15)
+    assert int(m["reward/epochs"]) == 15 and int(m["reward/n_labels"]) == n
+    print("score MSE", before, "->", mse(s))
     assert mse(s) < 0.25 * before

@@ -94,5 +94,14 @@ def test_presets_resolve():
     m = cfg.resolve("probe-point", preset="metaworld")
     assert m.sac.critic_hidden == (256, 256, 256) and m.sac.batch_size == 512
     assert cfg.resolve("probe-point").sac == cfg.SACConfig()  # defaults, no preset
-    docs = cfg.field_docs(cfg.SACConfig)
-    assert all(docs.get(f) for f in cfg.SACConfig.__dataclass_fields__)
+    for section in (cfg.RunConfig, cfg.SACConfig, cfg.TrainConfig, cfg.EvalConfig,
+                    cfg.LogConfig):
+        docs = cfg.field_docs(section)
+        assert all(docs.get(f) for f in section.__dataclass_fields__), section
+
+
+def test_bad_preset_names_its_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sac]\nbatch_sise = 3\n")
+    with pytest.raises(cfg.ConfigError, match="bad.toml: unknown config key 'sac.batch_sise'"):
+        cfg.resolve("probe-point", preset=str(bad))

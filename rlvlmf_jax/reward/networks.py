@@ -39,6 +39,21 @@ def to_unit_float(frames: jax.Array, dtype: Any = jnp.float32) -> jax.Array:
     return frames.astype(dtype)
 
 
+def lecun_normal(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
+    """flax's default kernel init (truncated-normal LeCun, fan-in ``prod(shape[:-1])``),
+    drawn as one flat vector then reshaped.
+
+    Same distribution as ``nn.initializers.lecun_normal()``; the flat draw is because
+    XLA:CPU (jax 0.10, partitionable threefry) takes seconds to compile each
+    multi-dimensional random draw but milliseconds for a 1-D one.
+    """
+    shape = tuple(shape)
+    fan_in = math.prod(shape[:-1])
+    std = math.sqrt(1.0 / fan_in) / 0.87962566103423978  # std of N(0,1) truncated to [-2, 2]
+    flat = jax.random.truncated_normal(key, -2.0, 2.0, (math.prod(shape),), dtype)
+    return (flat * std).reshape(shape)
+
+
 def _flatten_images(frames: jax.Array) -> tuple[jax.Array, tuple[int, ...]]:
     if frames.ndim < 3:
         raise ValueError(f"expected images [..., h, w, c], got shape {frames.shape}")
@@ -72,7 +87,7 @@ def _strided_patches(x: jax.Array, k: int, s: int) -> jax.Array:
 
 class Conv2D(nn.Module):
     """2-D convolution, NHWC, symmetric zero ``padding`` then VALID; params like ``nn.Conv``
-    (``kernel [k, k, C_in, F]``, lecun-normal; ``bias [F]``, zeros).
+    (``kernel [k, k, C_in, F]``, :func:`lecun_normal`; ``bias [F]``, zeros).
 
     ``impl``: ``"xla"`` (``lax.conv_general_dilated``), ``"im2col"`` (strided slices +
     matmul, same numbers) or ``"auto"`` (:func:`default_conv_impl`).
@@ -89,7 +104,7 @@ class Conv2D(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         k, c = self.kernel_size, x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
+        kernel = self.param("kernel", lecun_normal, (k, k, c, self.features))
         kernel, x = kernel.astype(self.dtype), x.astype(self.dtype)
         if self.padding:
             p = self.padding
@@ -159,7 +174,7 @@ class RewardCNN(nn.Module):
             x = Conv2D(c, k, s, impl=self.conv_impl, dtype=self.dtype)(x)
             x = nn.relu(x)
         x = x.reshape((x.shape[0], -1))
-        x = nn.Dense(1, dtype=self.dtype)(x)
+        x = nn.Dense(1, dtype=self.dtype, kernel_init=lecun_normal)(x)
         return jnp.tanh(x[:, 0]).astype(jnp.float32).reshape(lead)
 
 
@@ -217,7 +232,7 @@ class ResNet18(nn.Module):
                 x = _BasicBlock(self.width * 2**i, strides, self.num_groups, self.conv_impl,
                                 self.dtype)(x)
         x = jnp.mean(x, axis=(1, 2))
-        x = nn.Dense(1, dtype=self.dtype)(x)
+        x = nn.Dense(1, dtype=self.dtype, kernel_init=lecun_normal)(x)
         return jnp.tanh(x[:, 0]).astype(jnp.float32).reshape(lead)
 
 

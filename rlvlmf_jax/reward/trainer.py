@@ -177,7 +177,8 @@ def _epoch(state: RewardState, dataset, key: jax.Array, usable: jax.Array,
     """
     n_rows, m = usable.shape[0], state.n_members
     n_usable = usable.sum()
-    u = jnp.where(usable, jax.random.uniform(key, (m, n_rows)), 2.0)
+    # a flat draw: multi-dimensional ones compile slowly on XLA:CPU (see networks.lecun_normal)
+    u = jnp.where(usable, jax.random.uniform(key, (m * n_rows,)).reshape(m, n_rows), 2.0)
     perm = jnp.argsort(u, axis=-1)  # [M, N]: the usable rows first, in random order
     offsets = jnp.arange(batch_size)
 

@@ -29,13 +29,16 @@ from typing import Any
 from rlvlmf_jax.sac.config import SACConfig
 from rlvlmf_jax.sac.training import TrainConfig
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"  # the repository's, if any
+# The presets shipped with the package (configs/ installed as rlvlmf_jax.configs).
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+if not CONFIG_DIR.is_dir():  # an editable install: the repository's configs/
+    CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 REWARDS = ("gt", "sparse")
 
 
 def config_dirs() -> list[Path]:
     """Where named presets are looked up, in order: ``$RLVLMF_CONFIG_DIR``,
-    ``./configs``, then the ``configs/`` of the repository this package runs from."""
+    ``./configs``, then the presets installed with the package."""
     dirs = [os.environ.get("RLVLMF_CONFIG_DIR"), Path.cwd() / "configs", CONFIG_DIR]
     out: list[Path] = []
     for d in dirs:

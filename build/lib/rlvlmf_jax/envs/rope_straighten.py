@@ -11,7 +11,7 @@ orientation and stiffen the ends.
 * action: 6-D, the xyz deltas of the two pickers in [-1, 1], times ``ACTION_SCALE`` metres
   a step; pickers stay above the table, inside the workspace, and never farther apart
   than the rope is long (so a policy cannot tear the ends off the pickers).
-* observation: the ``n_links + 1`` points along the rope (link origins plus the tip),
+* observation: the ``n_links + 1`` points along the rope (the joints and both ends),
   xyz each: 12 points = the paper's 36-d state for the default 11 links.
 * GT progress and reward: end-to-end distance over rope length (1 = straight).
 * success: progress >= 0.95 at the step in question (the last step for an episode).
@@ -58,27 +58,36 @@ def default_config() -> dict[str, Any]:
 def rope_xml(n_links: int, length: float, radius: float, stiffness: float, damping: float) -> str:
     """The scene of ``assets/rope_straighten.xml`` with a straight chain along +x spliced in.
 
-    Link ``i``'s body origin is its first end; its capsule runs along local +x. The
-    straight chain is only the reference pose: ``_reset_data`` curls it.
+    The chain's root (free joint) is the *middle* link and two branches of ball-jointed
+    links hang off it, towards either end. That halves the kinematic tree's depth
+    against a root at one end, and depth is what MJX's batched kinematics pays for on
+    CPU: XLA's fusion duplicates the chained quaternion products, and at a depth of 11
+    a vmapped forward pass is ~250x slower than at 6 (1.3 s vs 5 ms, batch 4).
+
+    Every link's frame has +x along the rope (from point i to point i+1). Forward links
+    (i >= mid) have their origin at point i, backward links (i < mid) at point i + 1;
+    site ``p{i}`` marks rope point i either way, and ``p{n}`` the tip.
     """
     seg = length / n_links
+    mid = n_links // 2
     mass = 0.05 / n_links  # a 50 g rope
-    geom = (
-        f'<geom type="capsule" fromto="0 0 0 {seg:.6f} 0 0" size="{radius}" mass="{mass:.6f}" '
-        f'material="rope" contype="1"/>'
-    )
-    joint = (
-        f'<joint type="ball" stiffness="{stiffness}" damping="{damping}" armature="2e-5"/>'
-    )
-    body = f'<site name="rope_end1" pos="{seg:.6f} 0 0" size="0.003"/>'
-    for i in reversed(range(n_links)):
-        head = '<freejoint name="root"/><site name="rope_end0" size="0.003"/>' if i == 0 else joint
-        pos = f"0 0 {radius}" if i == 0 else f"{seg:.6f} 0 0"
-        body = f'<body name="link{i}" pos="{pos}">{head}{geom}{body}</body>'
-    eq = (
-        '<connect site1="rope_end0" site2="picker0"/>'
-        '<connect site1="rope_end1" site2="picker1"/>'
-    )
+    joint = f'<joint type="ball" stiffness="{stiffness}" damping="{damping}" armature="2e-5"/>'
+
+    def geom(a, b):
+        return (f'<geom type="capsule" fromto="{a:.6f} 0 0 {b:.6f} 0 0" size="{radius}" '
+                f'mass="{mass:.6f}" material="rope" contype="1"/>')
+
+    fwd = f'<site name="p{n_links}" pos="{seg:.6f} 0 0" size="0.003"/>'
+    for i in reversed(range(mid + 1, n_links)):
+        fwd = f'<body name="link{i}" pos="{seg:.6f} 0 0">{joint}{geom(0, seg)}<site name="p{i}" size="0.003"/>{fwd}</body>'
+    back = ""
+    for i in range(mid):  # built from the far end (link 0) inwards
+        pos = "0 0 0" if i == mid - 1 else f"{-seg:.6f} 0 0"
+        site = f'<site name="p{i}" pos="{-seg:.6f} 0 0" size="0.003"/>'
+        back = f'<body name="link{i}" pos="{pos}">{joint}{geom(-seg, 0)}{site}{back}</body>'
+    body = (f'<body name="link{mid}" pos="0 0 {radius}"><freejoint name="root"/>{geom(0, seg)}'
+            f'<site name="p{mid}" size="0.003"/>{back}{fwd}</body>')
+    eq = (f'<connect site1="p0" site2="picker0"/><connect site1="p{n_links}" site2="picker1"/>')
     assets = resources.files("rlvlmf_jax.envs").joinpath("assets")
     xml = assets.joinpath("rope_straighten.xml").read_text()
     return xml.replace("<!-- ROPE -->", body).replace("<!-- EQUALITY -->", eq)
@@ -87,7 +96,7 @@ def rope_xml(n_links: int, length: float, radius: float, stiffness: float, dampi
 class RopeStraighten(Task):
     name = "rope-straighten"
     goal = "to straighten the blue rope"
-    horizon = 75  # SoftGym RopeFlatten's episode length
+    horizon = 40  # SoftGym RopeFlattenEasy (the authors' rope task): 40 steps
     camera = "topdown"
     hidden_groups = (2,)  # the pickers: the images show the rope and the table only
     image_size = 64
@@ -113,8 +122,7 @@ class RopeStraighten(Task):
         self.n_links, self.length, self.radius = int(n_links), float(length), float(radius)
         self.curl, self.bend_noise = tuple(map(float, curl)), float(bend_noise)
         m = self.mj_model
-        self._links = np.array([m.body(f"link{i}").id for i in range(self.n_links)])
-        self._tip = m.site("rope_end1").id
+        self._points = np.array([m.site(f"p{i}").id for i in range(self.n_links + 1)])
 
     @property
     def action_size(self) -> int:
@@ -122,8 +130,8 @@ class RopeStraighten(Task):
 
     # ---------------------------------------------------------------- state
     def points(self, data: mjx.Data) -> jax.Array:
-        """[n_links + 1, 3] points along the rope: every link's first end, then the tip."""
-        return jnp.concatenate([data.xpos[self._links], data.site_xpos[self._tip][None]])
+        """[n_links + 1, 3] points along the rope, from the end held by picker 0 to the tip."""
+        return data.site_xpos[self._points]
 
     def _observe(self, data: mjx.Data) -> jax.Array:
         return self.points(data).reshape(-1)
@@ -160,7 +168,14 @@ class RopeStraighten(Task):
         def rot_z(a):
             return jnp.stack([jnp.cos(a / 2), 0.0 * a, 0.0 * a, jnp.sin(a / 2)], -1)
 
-        qpos = jnp.concatenate([pts[0], rot_z(heading), rot_z(bends).reshape(-1)])
+        # qpos: the middle link's free joint, then the ball joints in body order -- the
+        # backward branch (links mid-1 .. 0, each rotated from its outer neighbour),
+        # then the forward branch (links mid+1 .. n-1, each from its inner neighbour).
+        mid = n // 2
+        back = -bends[:mid][::-1]  # link i < mid relative to link i + 1
+        fwd = bends[mid:]  # link i > mid relative to link i - 1
+        qpos = jnp.concatenate([pts[mid], rot_z(angles[mid]), rot_z(back).reshape(-1),
+                                rot_z(fwd).reshape(-1)])
         data = mjx.make_data(self.mjx_model)
         mocap = jnp.stack([pts[0], pts[-1]]).astype(data.mocap_pos.dtype)
         return data.replace(qpos=qpos.astype(data.qpos.dtype), mocap_pos=mocap)

@@ -124,11 +124,20 @@ class SawyerTask(Task):
         return data.replace(mocap_pos=data.mocap_pos.at[0].set(target), ctrl=ctrl)
 
     def step(self, state: State, action: jax.Array) -> State:
-        """Base step, then MetaWorld's frame stacking: the old current frame moves to
-        obs[18:36]."""
+        """Base step, then what MetaWorld does after its substeps: ``mj_forward``, so
+        the observation, reward and ground truth describe the new ``qpos`` (after
+        ``mjx.step`` the positions in the data are one substep old), and frame stacking:
+        the old current frame moves to obs[18:36]."""
         new = super().step(state, action)
-        obs = jnp.concatenate([new.obs[:18], state.obs[:18], new.obs[36:]])
-        return new.replace(obs=obs)
+        data = mjx.kinematics(self.mjx_model, new.pipeline_state)
+        obs = jnp.concatenate([self._frame(data), state.obs[:18], self._goal_obs(data)])
+        info = {
+            **new.info,
+            "progress": self._progress(data),
+            "success": self._accumulate_success(state.info["success"], data),
+        }
+        reward = self._reward(data, jnp.clip(action, -1.0, 1.0))
+        return new.replace(pipeline_state=data, obs=obs, reward=reward, info=info)
 
     def _frame(self, data: mjx.Data) -> jax.Array:
         """The 18 per-frame values: hand, opening, object pos + quat, empty 2nd object."""
@@ -136,10 +145,12 @@ class SawyerTask(Task):
         grip = self.gripper_opening(data)[None]
         return jnp.concatenate([self.hand_pos(data), grip, pos, quat, jnp.zeros(7)])
 
+    def _goal_obs(self, data: mjx.Data) -> jax.Array:
+        return self._goal(data) * (1.0 if self.goal_observable else 0.0)
+
     def _observe(self, data: mjx.Data) -> jax.Array:
         frame = self._frame(data)
-        goal = self._goal(data) * (1.0 if self.goal_observable else 0.0)
-        return jnp.concatenate([frame, frame, goal])
+        return jnp.concatenate([frame, frame, self._goal_obs(data)])
 
     def _accumulate_success(self, success_so_far: jax.Array, data: mjx.Data) -> jax.Array:
         return jnp.maximum(success_so_far, self._success_now(data).astype(jnp.float32))

@@ -30,10 +30,13 @@ class RunningMeanStd(struct.PyTreeNode):
     def std(self) -> jax.Array:
         return jnp.sqrt(self.var)
 
-    def update(self, x: jax.Array) -> RunningMeanStd:
+    def update(self, x: jax.Array, valid: jax.Array | None = None) -> RunningMeanStd:
+        """Adds the values of ``x`` (only where ``valid``, if given: static shapes)."""
         x = x.reshape(-1).astype(jnp.float32)
-        batch_count = jnp.float32(x.shape[0])
-        batch_mean, batch_var = x.mean(), x.var()
+        valid = jnp.ones(x.shape, bool) if valid is None else valid.reshape(-1)
+        batch_count = jnp.maximum(valid.sum(), 1).astype(jnp.float32)
+        batch_mean = jnp.sum(jnp.where(valid, x, 0.0)) / batch_count
+        batch_var = jnp.sum(jnp.where(valid, (x - batch_mean) ** 2, 0.0)) / batch_count
         delta = batch_mean - self.mean
         total = self.count + batch_count
         mean = self.mean + delta * batch_count / total

@@ -166,8 +166,9 @@ def cast(scene: Scene, d: mjx.Data, pnt: jax.Array, vec: jax.Array):
 
 def cast_surface(scene: Scene, d: mjx.Data, pnt: jax.Array, vec: jax.Array):
     """``cast`` plus what shading needs at the hit: (distance, geom id, unit world
-    normal facing the ray [3], base RGB [3]; the background colour if no hit)."""
+    normal facing the ray [3], +z if no hit; base RGB [3], the background if no hit)."""
     dist, gid, n, color = _cast(scene, d, pnt, vec, surface=True)
     n = n * jax.lax.rsqrt(jnp.maximum(geo.dot3(n, n), 1e-24))
     n = jnp.where(geo.dot3(n, vec) > 0, -n, n)
+    n = jnp.where(gid >= 0, n, jnp.array([0.0, 0.0, 1.0], jnp.float32))
     return dist, gid, n, color

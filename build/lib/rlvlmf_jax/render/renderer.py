@@ -1,24 +1,26 @@
 """The renderer: batched RGB, depth and segmentation of any MJX model, on the device.
 
-One pass per pixel: a primary ray from the model's camera (``intersect.cast``:
-fused primitive tests with MuJoCo's conventions, ``mjx.ray`` for meshes), the winner's surface normal, an optional shadow
-ray towards the light, then shading. Depth and segmentation fall out of the same
-primary ray. Everything is pure JAX, so the same code runs on CPU and GPU, under
-``jit`` and ``vmap``.
+One pass per pixel: a primary ray from the model's camera (``intersect``: the
+primitive tests of ``primitives`` with MuJoCo's conventions, ``mjx.ray`` for
+meshes) gives depth, geom id, the surface normal and base colour; an optional
+shadow ray goes towards the light; then ``shading``. Everything is pure JAX, so
+the same code runs on CPU and GPU, under ``jit`` and ``vmap``.
 
 Performance notes (why the code is shaped like this):
 
 * Pixels are a ``vmap`` whose ray origin is *not* batched, so the per-geom
   transform of the camera position is computed once per image; for shadow rays
   the light direction is the unbatched input instead.
-* The ray cast is elementwise arithmetic unrolled over the visible geoms (see
-  ``intersect``), so XLA fuses it into few kernels; vector maths on 3-vectors is
-  written out by component for the same reason (no size-3 reductions).
-* Normals and colours ride along in the same loop, picked with ``where`` like
-  the distance, so there is no gather by geom id and the whole pixel is one
-  elementwise computation XLA can fuse.
+* On GPU the cast is elementwise arithmetic unrolled over the visible geoms, with
+  the winner's normal and colour picked by ``where`` like its distance: no gather,
+  reduction or matrix product, so XLA fuses a pixel into few kernels. On CPU a
+  grouped-by-type cast compiles far faster (``RenderConfig.unroll``).
 * Shadows double the ray cost, so they are a static switch (``shadows=False``
   traces no shadow ray at all).
+
+Measured (one H100, CartPole 64x64, batch 4096, rgb only): 3.5M frames/s without
+shadows, 1.5M with (1.2M when depth and segmentation are also returned), against
+2.0M for flat-coloured ``mjx.ray`` frames in the same run.
 """
 
 from __future__ import annotations
@@ -29,7 +31,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from mujoco import mjx
 
 from rlvlmf_jax.render import camera as camera_lib
@@ -153,8 +154,9 @@ class Renderer:
             base, normal, vec, light, lit, cfg.ambient, cfg.diffuse, cfg.specular, cfg.shininess
         )
         color = jnp.where(gid >= 0, color, base)  # base is the background colour there
-        # One packed result per pixel: a single output keeps XLA from fusing a copy
-        # of the whole pixel computation into each of three outputs.
+        # One packed result per pixel: with three separate outputs XLA (seen on CPU)
+        # fuses a copy of the pixel computation into each of them. Geom ids are exact
+        # in float32 below 2**24.
         rgb255 = jnp.floor(jnp.clip(color, 0.0, 1.0) * 255.0 + 0.5)
         return jnp.concatenate([rgb255, dist[None], gid.astype(jnp.float32)[None]])
 
@@ -171,8 +173,8 @@ class Renderer:
         return Image(rgb, packed[..., 3], packed[..., 4].astype(jnp.int32))
 
     def normals(self, data: mjx.Data) -> jax.Array:
-        """World-frame unit surface normals [H, W, 3] facing the camera (for checks and
-        debugging; background pixels hold an arbitrary unit vector)."""
+        """World-frame unit surface normals [H, W, 3] facing the camera, +z where
+        nothing is hit (for checks and debugging)."""
         cast = lambda d, o, v: intersect.cast_surface(self._scene, d, o, v)  # noqa: E731
         return self._per_pixel(cast, data)[2]
 

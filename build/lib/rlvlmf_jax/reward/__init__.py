@@ -18,6 +18,7 @@ from rlvlmf_jax.reward.losses import (EQUAL, NO_PREFERENCE, LossAux, PreferenceB
                                       score_to_unit, segment_returns)
 from rlvlmf_jax.reward.metrics import evaluate, pair_accuracy, rankdata, spearman
 from rlvlmf_jax.reward.networks import (Conv2D, ResNet18, RewardCNN, apply_ensemble,
+                                        cnn_visible_extent,
                                         default_conv_impl, default_member_mode, init_ensemble,
                                         make_network, map_members, to_unit_float)
 from rlvlmf_jax.reward.synthetic import preference_labels, progress_bar_frames
@@ -29,7 +30,7 @@ from rlvlmf_jax.reward.trainer import (PreferenceDataset, RewardState, ScoreData
 __all__ = [
     "Conv2D", "EQUAL", "NO_PREFERENCE", "LossAux", "PreferenceBatch", "PreferenceDataset", "ResNet18",
     "RewardCNN", "RewardState", "ScoreBatch", "ScoreDataset", "apply_ensemble",
-    "bradley_terry_logits", "bradley_terry_loss", "create_reward_state", "default_conv_impl",
+    "bradley_terry_logits", "bradley_terry_loss", "cnn_visible_extent", "create_reward_state", "default_conv_impl",
     "default_member_mode", "disagreement",
     "evaluate", "fit", "fit_loop", "init_ensemble", "make_network",
     "make_preference_dataset", "make_score_dataset", "map_members", "pair_accuracy", "predict",

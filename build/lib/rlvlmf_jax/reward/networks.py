@@ -4,8 +4,10 @@ Two bodies, both ending in ``Dense(1)`` and ``tanh`` as the authors' code does:
 
 * :class:`RewardCNN` -- the authors' 4-layer CNN (kernels ``[5, 3, 3, 3]``, strides
   ``[3, 2, 2, 2]``, channels ``[16, 32, 64, 128]``, VALID padding, ReLU, flatten).
-  With VALID padding the image must be at least 47 pixels a side: 64 x 64 gives
-  feature maps 20 -> 9 -> 4 -> 1, 48 x 48 gives 15 -> 7 -> 3 -> 1.
+  With VALID padding the image must be at least 47 pixels a side: 48 x 48 gives
+  feature maps 15 -> 7 -> 3 -> 1. At 64 x 64 (20 -> 9 -> 4 -> 1) the last conv reads 3 of
+  the 4 rows and columns, so pixels 47..63 never reach the output
+  (:func:`cnn_visible_extent`); prefer sides 47/48, 71/72 or 95/96.
 * :class:`ResNet18` -- a ResNet-18 (basic blocks ``[2, 2, 2, 2]``) for the deformable
   tasks. It uses **GroupNorm instead of BatchNorm**, so it has no mutable batch
   statistics: ``apply`` is a pure function of (params, image), the same in training
@@ -35,6 +37,21 @@ def to_unit_float(frames: jax.Array, dtype: Any = jnp.float32) -> jax.Array:
     if jnp.issubdtype(frames.dtype, jnp.integer):
         return frames.astype(dtype) / 255.0
     return frames.astype(dtype)
+
+
+def lecun_normal(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
+    """flax's default kernel init (truncated-normal LeCun, fan-in ``prod(shape[:-1])``),
+    drawn as one flat vector then reshaped.
+
+    Same distribution as ``nn.initializers.lecun_normal()``; the flat draw is because
+    XLA:CPU (jax 0.10, partitionable threefry) takes seconds to compile each
+    multi-dimensional random draw but milliseconds for a 1-D one.
+    """
+    shape = tuple(shape)
+    fan_in = math.prod(shape[:-1])
+    std = math.sqrt(1.0 / fan_in) / 0.87962566103423978  # std of N(0,1) truncated to [-2, 2]
+    flat = jax.random.truncated_normal(key, -2.0, 2.0, (math.prod(shape),), dtype)
+    return (flat * std).reshape(shape)
 
 
 def _flatten_images(frames: jax.Array) -> tuple[jax.Array, tuple[int, ...]]:
@@ -70,7 +87,7 @@ def _strided_patches(x: jax.Array, k: int, s: int) -> jax.Array:
 
 class Conv2D(nn.Module):
     """2-D convolution, NHWC, symmetric zero ``padding`` then VALID; params like ``nn.Conv``
-    (``kernel [k, k, C_in, F]``, lecun-normal; ``bias [F]``, zeros).
+    (``kernel [k, k, C_in, F]``, :func:`lecun_normal`; ``bias [F]``, zeros).
 
     ``impl``: ``"xla"`` (``lax.conv_general_dilated``), ``"im2col"`` (strided slices +
     matmul, same numbers) or ``"auto"`` (:func:`default_conv_impl`).
@@ -87,7 +104,7 @@ class Conv2D(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         k, c = self.kernel_size, x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
+        kernel = self.param("kernel", lecun_normal, (k, k, c, self.features))
         kernel, x = kernel.astype(self.dtype), x.astype(self.dtype)
         if self.padding:
             p = self.padding
@@ -116,6 +133,24 @@ def max_pool_3x3_s2(x: jax.Array, impl: str = "auto") -> jax.Array:
     return out
 
 
+def cnn_visible_extent(side: int, kernels: Sequence[int] = (5, 3, 3, 3),
+                       strides: Sequence[int] = (3, 2, 2, 2)) -> int:
+    """How many leading pixels of an image side reach the output of VALID strided convs.
+
+    The rest (at the right / bottom edge) is never seen. For the authors' CNN: 47 of 48,
+    **47 of 64**, 71 of 72, 95 of 96 -- sides ``24 k + 23`` (47, 71, 95) waste nothing.
+    """
+    n = side
+    for k, s in zip(kernels, strides):
+        n = (n - k) // s + 1
+    if n < 1:
+        return 0
+    last = n - 1
+    for k, s in zip(reversed(tuple(kernels)), reversed(tuple(strides))):
+        last = last * s + k - 1
+    return last + 1
+
+
 class RewardCNN(nn.Module):
     """The authors' reward CNN: 4 VALID convs with ReLU, flatten, Dense(1), tanh."""
 
@@ -139,7 +174,7 @@ class RewardCNN(nn.Module):
             x = Conv2D(c, k, s, impl=self.conv_impl, dtype=self.dtype)(x)
             x = nn.relu(x)
         x = x.reshape((x.shape[0], -1))
-        x = nn.Dense(1, dtype=self.dtype)(x)
+        x = nn.Dense(1, dtype=self.dtype, kernel_init=lecun_normal)(x)
         return jnp.tanh(x[:, 0]).astype(jnp.float32).reshape(lead)
 
 
@@ -197,7 +232,7 @@ class ResNet18(nn.Module):
                 x = _BasicBlock(self.width * 2**i, strides, self.num_groups, self.conv_impl,
                                 self.dtype)(x)
         x = jnp.mean(x, axis=(1, 2))
-        x = nn.Dense(1, dtype=self.dtype)(x)
+        x = nn.Dense(1, dtype=self.dtype, kernel_init=lecun_normal)(x)
         return jnp.tanh(x[:, 0]).astype(jnp.float32).reshape(lead)
 
 
@@ -222,26 +257,38 @@ def map_members(fn: Callable, params: Any, *args: Any, in_axes: Sequence[int | N
     """``fn(params[m], *args_m)`` for every member ``m``, outputs stacked on axis 0.
 
     ``in_axes[i]`` is 0 when ``args[i]`` carries the member axis, None when shared.
-    ``mode="vmap"`` vmaps over members (batched convs, one kernel per layer);
-    ``mode="unroll"`` traces one copy per member and stacks the results. Both give the
-    same numbers; on XLA:CPU the vmapped (grouped) convolutions and their gradients are
-    several times slower than the unrolled ones, hence :func:`default_member_mode`.
+    Modes (same numbers, different programs):
+
+    * ``"vmap"`` -- batched over members (one kernel per layer); best on GPU.
+    * ``"map"`` -- ``lax.map``, members one after another in a loop: the network is
+      compiled once, not M times; best on CPU with ``conv_impl="im2col"``.
+    * ``"unroll"`` -- one traced copy per member, stacked.
+
+    On XLA:CPU vmapped (grouped) convolutions and their gradients are several times
+    slower than one member at a time, hence :func:`default_member_mode`.
     """
     in_axes = tuple(in_axes) + (None,) * (len(args) - len(tuple(in_axes)))
     if mode == "vmap":
         return jax.vmap(fn, in_axes=(0,) + in_axes)(params, *args)
+    mapped = [a for a, ax in zip(args, in_axes) if ax == 0]
+
+    def one(params_m, mapped_m):
+        it = iter(mapped_m)
+        return fn(params_m, *[next(it) if ax == 0 else a for a, ax in zip(args, in_axes)])
+
+    if mode == "map":
+        return jax.lax.map(lambda xs: one(*xs), (params, mapped))
     if mode != "unroll":
-        raise ValueError(f"member mode must be 'vmap' or 'unroll', got {mode!r}")
+        raise ValueError(f"member mode must be 'vmap', 'map' or 'unroll', got {mode!r}")
     n = jax.tree_util.tree_leaves(params)[0].shape[0]
     take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
-    outs = [fn(take(params, i), *[take(a, i) if ax == 0 else a for a, ax in zip(args, in_axes)])
-            for i in range(n)]
+    outs = [one(take(params, i), take(mapped, i)) for i in range(n)]
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
 
 
 def default_member_mode() -> str:
-    """``"unroll"`` on the CPU backend, ``"vmap"`` elsewhere (GPU/TPU)."""
-    return "unroll" if jax.default_backend() == "cpu" else "vmap"
+    """``"map"`` on the CPU backend, ``"vmap"`` elsewhere (GPU/TPU)."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
 
 
 def apply_ensemble(net: nn.Module, params: Any, frames: jax.Array,

@@ -6,7 +6,8 @@ one section per part: ``sac`` (:class:`~rlvlmf_jax.sac.SACConfig`), ``train``
 docstring (the string literal under it); :func:`field_docs` reads them back.
 
 Resolution order: dataclass defaults (the authors' MetaWorld values), then a preset
-(``configs/NAME.toml``; by default the one named after the task, when it exists), then
+(``configs/NAME.toml``, see :func:`config_dirs`; by default the one named after the
+task, when it exists), then
 ``section.field=value`` overrides from the command line. Unknown keys and bad values
 raise ``ConfigError`` with a one-line message.
 """
@@ -17,6 +18,7 @@ import ast
 import dataclasses
 import inspect
 import json
+import os
 import textwrap
 import tomllib
 import types
@@ -27,8 +29,29 @@ from typing import Any
 from rlvlmf_jax.sac.config import SACConfig
 from rlvlmf_jax.sac.training import TrainConfig
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+# The presets shipped with the package (configs/ installed as rlvlmf_jax.configs).
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+if not CONFIG_DIR.is_dir():  # an editable install: the repository's configs/
+    CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 REWARDS = ("gt", "sparse")
+
+
+def config_dirs() -> list[Path]:
+    """Where named presets are looked up, in order: ``$RLVLMF_CONFIG_DIR``,
+    ``./configs``, then the presets installed with the package."""
+    dirs = [os.environ.get("RLVLMF_CONFIG_DIR"), Path.cwd() / "configs", CONFIG_DIR]
+    out: list[Path] = []
+    for d in dirs:
+        if d and Path(d).is_dir() and Path(d).resolve() not in [p.resolve() for p in out]:
+            out.append(Path(d))
+    return out
+
+
+def find_preset(name: str) -> Path | None:
+    for d in config_dirs():
+        if (d / f"{name}.toml").is_file():
+            return d / f"{name}.toml"
+    return None
 
 
 class ConfigError(ValueError):
@@ -204,11 +227,12 @@ def preset_path(name_or_path: str) -> Path:
     path = Path(name_or_path)
     if path.is_file():
         return path
-    candidate = CONFIG_DIR / f"{name_or_path}.toml"
-    if candidate.is_file():
-        return candidate
-    known = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))) or "none"
-    raise ConfigError(f"no preset {name_or_path!r} (a file, or one of: {known})")
+    found = find_preset(name_or_path)
+    if found is not None:
+        return found
+    names = {p.stem for d in config_dirs() for p in d.glob("*.toml")}
+    known = ", ".join(sorted(names)) or "none found"
+    raise ConfigError(f"no preset {name_or_path!r} (a TOML file, or one of: {known})")
 
 
 def load_preset(path: Path) -> dict[str, Any]:
@@ -227,11 +251,14 @@ def resolve(
     """Defaults, then the preset (default: the one named after the task, if any), then
     the overrides; validated."""
     config = RunConfig(task=task, reward=reward)
-    if preset is None and (CONFIG_DIR / f"{task}.toml").is_file():
+    if preset is None and find_preset(task) is not None:
         preset = task
     if preset:
         path = preset_path(preset)
-        config = apply(config, load_preset(path))
+        try:
+            config = apply(config, load_preset(path))
+        except ConfigError as err:
+            raise ConfigError(f"{path}: {err}") from None
         config = dataclasses.replace(config, task=task, reward=reward, preset=path.stem)
     config = apply(config, overrides or {})
     return validated(config)

@@ -111,7 +111,7 @@ def plot_learning_curve(metrics_path: Path, path: Path) -> None:
             x = np.array([r["step"] for r in rows], float)
             y = np.array([r[key] for r in rows], float)
             se = np.array([r.get(f"{key}/stderr") or 0.0 for r in rows], float)
-            ax.plot(x, y)
+            ax.plot(x, y, "o-", markersize=3)
             ax.fill_between(x, y - se, y + se, alpha=0.3)
         ax.set_title(title)
         ax.set_xlabel("env steps per seed")

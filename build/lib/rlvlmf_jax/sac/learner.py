@@ -92,7 +92,7 @@ def init(key: jax.Array, obs_size: int, action_size: int, config: SACConfig) -> 
     return SACState(
         actor_params=actor_params,
         critic_params=critic_params,
-        target_critic_params=critic_params,
+        target_critic_params=jax.tree.map(jnp.copy, critic_params),  # own buffers
         log_alpha=log_alpha,
         actor_opt_state=actor_tx.init(actor_params),
         critic_opt_state=critic_tx.init(critic_params),

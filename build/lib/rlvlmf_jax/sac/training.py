@@ -1,8 +1,9 @@
 """The compiled training chunk: K iterations of (act, step, store, update) per call.
 
-One *iteration* steps the ``num_envs`` environments of every seed once (vmapped over
-seeds and environments), resets the finished ones, writes the ``num_envs``
-transitions into each seed's replay buffer and then makes
+One *iteration* resets the environments that finished in the previous iteration,
+steps the ``num_envs`` environments of every seed once (vmapped over seeds and
+environments), writes the ``num_envs`` transitions into each seed's replay buffer
+(a terminal transition keeps its true ``next_obs``) and then makes
 ``num_envs * updates_per_step`` sequential SAC updates per seed (vmapped over seeds).
 ``updates_per_step`` is therefore gradient updates per environment step, the same
 ratio whatever ``num_envs``: 1M environment steps at ``updates_per_step = 1`` are 1M
@@ -98,6 +99,7 @@ class SeedState:
     sac: learner.SACState
     replay: ReplayBuffer
     env: State  # leaves [N, ...]
+    done: jax.Array  # [N] bool, the episode ended: reset before the next step
     episode_return: jax.Array  # [N] GT return of the running episodes
     key: jax.Array  # [2] uint32, acting / resets / minibatches
     reward_params: Any  # the reward source's state (() for ground truth)
@@ -132,6 +134,7 @@ class Trainer:
         self.config = train_config
         self.reward_fn = reward_fn
         self.reward_init = reward_init or (lambda key: ())
+        self._init_jit = jax.jit(self._init, static_argnums=1)
         self._chunk_jit = jax.jit(self.chunk, donate_argnums=0)
         self._compiled: dict[Any, Any] = {}
         self.evaluate_jit = jax.jit(self.evaluate, static_argnums=2)
@@ -151,7 +154,7 @@ class Trainer:
 
         Built under ``jit`` so that every leaf is its own buffer (the chunk donates
         them all)."""
-        return jax.jit(self._init, static_argnums=1)(key, num_seeds)
+        return self._init_jit(key, num_seeds)
 
     def _init(self, key: jax.Array, num_seeds: int) -> TrainState:
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num_seeds))
@@ -163,20 +166,23 @@ class Trainer:
         k_sac, k_env, k_loop, k_reward = jax.random.split(key, 4)
         task, n = self.task, self.config.num_envs
         sac = learner.init(k_sac, task.observation_size, task.action_size, self.sac_config)
-        env = jax.vmap(task.reset)(rollout.reset_keys(k_env, n))
+        # Placeholder environments, all marked done: the first iteration resets them
+        # (so the reset is compiled once, inside the chunk, not here as well).
+        env_shape = jax.eval_shape(jax.vmap(task.reset), rollout.reset_keys(k_env, n))
+        env = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), env_shape)
         reward_params = self.reward_init(k_reward)
-        one = jax.tree.map(lambda x: x[0], env)
         _, example = jax.eval_shape(
-            lambda: rollout.env_step(
-                task, self.reward_fn, reward_params,
-                jax.tree.map(lambda x: x[None], one), jnp.zeros((1, task.action_size)),
-            )
+            lambda e: rollout.env_step(
+                task, self.reward_fn, reward_params, e, jnp.zeros((n, task.action_size))
+            ),
+            env_shape,
         )
         example = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), example)
         return SeedState(
             sac=sac,
             replay=replay.init(example, self.config.buffer_capacity),
             env=env,
+            done=jnp.ones((n,), bool),
             episode_return=jnp.zeros((n,), jnp.float32),
             key=k_loop,
             reward_params=reward_params,
@@ -197,27 +203,17 @@ class Trainer:
 
     def _iteration(self, state: TrainState, _):
         cfg = self.config
+        keys = jax.vmap(lambda k: jax.random.split(k, 4))(state.seeds.key)  # [S, 4, 2]
+        k_next, k_reset, k_act, k_update = (keys[:, i] for i in range(4))
+        seeds = self._reset_finished(state.seeds.replace(key=k_next), k_reset)
         warm = state.env_steps < cfg.learning_starts
-        seeds, trans, keys, ep = jax.vmap(self._act, in_axes=(0, None))(state.seeds, warm)
+        seeds, trans, ep = jax.vmap(self._act, in_axes=(0, 0, None))(seeds, k_act, warm)
         done = (trans.terminated + trans.truncated) > 0  # [S, N]
-
-        def reset(args):
-            env, ret, k = args
-            fresh = jax.vmap(lambda e, d, kk: rollout.auto_reset(self.task, e, d, kk))(
-                env, done, k
-            )
-            return fresh, jnp.where(done, 0.0, ret)
-
-        env, ep_ret = jax.lax.cond(
-            jnp.any(done), reset, lambda a: a[:2], (seeds.env, seeds.episode_return, keys[0])
-        )
-        seeds = seeds.replace(
-            env=env, episode_return=ep_ret, replay=jax.vmap(replay.add)(seeds.replay, trans)
-        )
+        seeds = seeds.replace(done=done, replay=jax.vmap(replay.add)(seeds.replay, trans))
         iteration = state.env_steps // cfg.num_envs
         do_update = ~warm & (iteration % cfg.update_every == 0)
         sac, metrics = jax.lax.cond(
-            do_update, self._updates, self._no_updates, seeds.sac, seeds.replay, keys[1]
+            do_update, self._updates, self._no_updates, seeds.sac, seeds.replay, k_update
         )
         out = {
             **metrics,
@@ -233,23 +229,41 @@ class Trainer:
         )
         return new_state, out
 
-    def _act(self, seed: SeedState, warm: jax.Array):
+    def _reset_finished(self, seeds: SeedState, keys: jax.Array) -> SeedState:
+        """Fresh random episodes where ``seeds.done``; skipped when no env finished
+        (the predicate spans all seeds, so the branch is a real ``cond``)."""
+
+        def reset(args):
+            env, ret, done, k = args
+            env = jax.vmap(lambda e, d, kk: rollout.auto_reset(self.task, e, d, kk))(
+                env, done, k
+            )
+            return env, jnp.where(done, 0.0, ret)
+
+        env, ret = jax.lax.cond(
+            jnp.any(seeds.done), reset, lambda a: a[:2],
+            (seeds.env, seeds.episode_return, seeds.done, keys),
+        )
+        return seeds.replace(env=env, episode_return=ret, done=jnp.zeros_like(seeds.done))
+
+    def _act(self, seed: SeedState, key: jax.Array, warm: jax.Array):
         """Acts in and steps one seed's environments (random actions while ``warm``)."""
-        key, k_act, k_reset, k_update = jax.random.split(seed.key, 4)
         obs = seed.env.obs
         shape = obs.shape[:-1] + (self.task.action_size,)
-        action = jax.lax.cond(
+        # A select, not a cond: the actor on N observations is cheap, and a GPU cond
+        # costs a device-to-host sync of its predicate every iteration.
+        k_random, k_policy = jax.random.split(key)
+        action = jnp.where(
             warm,
-            lambda: jax.random.uniform(k_act, shape, minval=-1.0, maxval=1.0),
-            lambda: learner.sample_action(seed.sac, obs, k_act),
+            jax.random.uniform(k_random, shape, minval=-1.0, maxval=1.0),
+            learner.sample_action(seed.sac, obs, k_policy),
         )
         env, trans = rollout.env_step(
             self.task, self.reward_fn, seed.reward_params, seed.env, action
         )
         ret = seed.episode_return + trans.gt_reward
         ep = {"return": ret, "success": env.info["success"].astype(jnp.float32)}
-        seed = seed.replace(env=env, episode_return=ret, key=key)
-        return seed, trans, (k_reset, k_update), ep
+        return seed.replace(env=env, episode_return=ret), trans, ep
 
     def _updates(self, sac, buffer, key):
         """``updates_per_iteration`` sequential SAC updates of every seed."""

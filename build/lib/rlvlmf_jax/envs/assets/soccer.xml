@@ -17,7 +17,7 @@
   </asset>
   <worldbody>
     <geom name="table" type="plane" size="0 0 1" material="table"/>
-    <camera name="soccer" pos="0 0.3 0.5" xyaxes="1 0 0 0 0.7359 0.6771" fovy="45"/>
+    <camera name="soccer" pos="0 0.36 0.44" xyaxes="1 0 0 0 0.7483 0.6633" fovy="42"/>
     <body name="soccer_ball" pos="0 0.6 0.026">
       <joint name="ball" type="free" damping="3e-4"/>
       <geom name="ball" type="sphere" size="0.026" mass="0.04" material="ball"/>

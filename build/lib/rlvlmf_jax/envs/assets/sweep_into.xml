@@ -25,7 +25,7 @@
     <geom name="slab_right" type="box" pos="0.79 0.6 -0.02" size="0.71 1.1 0.02" material="table"/>
     <geom name="slab_front" type="box" pos="0 0.13 -0.02" size="0.08 0.63 0.02" material="table"/>
     <geom name="slab_back" type="box" pos="0 1.31 -0.02" size="0.08 0.39 0.02" material="table"/>
-    <camera name="sweep" pos="0 0.32 0.55" xyaxes="1 0 0 0 0.8017 0.5977" fovy="45"/>
+    <camera name="sweep" pos="0 0.44 0.42" xyaxes="1 0 0 0 0.8229 0.5682" fovy="45"/>
     <body name="obj" pos="0 0.6 0.02">
       <joint name="obj_x" type="slide" axis="1 0 0" damping="1"/>
       <joint name="obj_y" type="slide" axis="0 1 0" damping="1"/>

@@ -1,0 +1,237 @@
+"""The device side of RL-VLM-F's preference loop, as pure functions of the training state.
+
+The SAC trainer (:mod:`rlvlmf_jax.sac.training`) carries one ``reward_params`` per
+seed; for RL-VLM-F that is a :class:`PebbleParams`: the reward ensemble, the
+preference buffer, and PEBBLE's state-entropy statistics. Two reward sources read it:
+
+* :meth:`PebbleProgram.intrinsic_reward` -- unsupervised pre-training: the k-NN
+  state-entropy reward against a reference set of stored observations;
+* :meth:`PebbleProgram.learned_reward` -- the ensemble's mean reward of the frame,
+  re-rendered on the device from the stored physics state.
+
+Between chunks (all jitted, vmapped over seeds):
+
+* :meth:`refresh_intrinsic` -- new reference set from the replay, running std
+  updated, whole replay relabelled with the intrinsic reward;
+* :meth:`reset_critic` -- PEBBLE's critic reset at the end of pre-training;
+* :meth:`learn` -- labelled pairs in, reward ensemble fitted (the paper's schedule),
+  the whole replay relabelled with the new reward (wrap-around included);
+* :meth:`queries` -- pairs chosen from recent frames (uniform / disagreement /
+  entropy), rendered at the oracle's size for the host.
+
+Deviation from PEBBLE, stated: its intrinsic reward is recomputed per minibatch; here
+it is recomputed for the whole buffer at every chunk boundary of the pre-training
+phase (keep those chunks short), which needs no change to the SAC update.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from rlvlmf_jax import reward as rwd
+from rlvlmf_jax.pebble import intrinsic, preferences, queries
+from rlvlmf_jax.sac import learner, replay
+from rlvlmf_jax.sac.training import SeedState, TrainState
+
+
+@dataclasses.dataclass(frozen=True)
+class PebbleConfig:
+    """RL-VLM-F / PEBBLE settings (defaults: the paper's CartPole schedule)."""
+
+    unsup_steps: int = 1000
+    """Environment steps per seed of unsupervised pre-training (after the seed steps)."""
+    session_every: int = 5000
+    """K: environment steps per seed between feedback sessions."""
+    queries_per_session: int = 50
+    """M: pairs per seed sent to the teacher each session."""
+    budget: int = 10000
+    """N: labels per seed in the whole run; never exceeded."""
+    query_method: str = "uniform"
+    """uniform | disagreement | entropy (PEBBLE's definitions)."""
+    pool_multiplier: int = 10
+    """disagreement/entropy: candidates scored per pair chosen."""
+    window_episodes: int = 100
+    """Pairs are drawn from this many most recent episodes (per seed)."""
+    image_size: int = 64
+    """Side of the images the reward model sees (re-rendered from state)."""
+    oracle_image_size: int = 0
+    """Side of the images the teacher sees (0: the task's VLM size)."""
+    network: str = "cnn"
+    """Reward network: cnn (the authors' 4-layer CNN) or resnet18."""
+    ensemble: int = 3
+    """Reward ensemble members."""
+    reward_lr: float = 3e-4
+    """Adam learning rate of the reward ensemble."""
+    reward_batch: int = 64
+    """Label minibatch of the reward update."""
+    reward_epochs: int = 50
+    """Up to this many passes over the label buffer per session."""
+    acc_threshold: float = 0.97
+    """Stop a session's reward training once train accuracy exceeds this."""
+    buffer_factor: int = 2
+    """Preference buffer capacity = buffer_factor x budget (the authors': 2)."""
+    knn_k: int = 5
+    """k of the k-NN state-entropy reward."""
+    reference_size: int = 4096
+    """Stored observations the k-NN reward compares against."""
+    relabel_chunk: int = 1024
+    """Frames rendered and scored at a time when relabelling the replay."""
+
+    def validate(self) -> None:
+        if self.query_method not in queries.QUERY_METHODS:
+            raise ValueError(f"pebble.query_method must be one of {queries.QUERY_METHODS}, "
+                             f"got {self.query_method!r}")
+        for name in ("session_every", "queries_per_session", "image_size", "ensemble",
+                     "reward_batch", "reward_epochs", "buffer_factor", "knn_k",
+                     "reference_size", "relabel_chunk", "window_episodes", "pool_multiplier"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"pebble.{name} must be >= 1, got {getattr(self, name)}")
+        if self.budget < 0 or self.unsup_steps < 0:
+            raise ValueError("pebble.budget and pebble.unsup_steps must be >= 0")
+
+
+@struct.dataclass
+class PebbleParams:
+    """One seed's reward-side state (``SeedState.reward_params``)."""
+
+    reward: rwd.RewardState
+    prefs: preferences.PreferenceBuffer
+    entropy: intrinsic.RunningMeanStd
+    reference: jax.Array  # [R, obs_dim] stored observations for the k-NN reward
+    reference_count: jax.Array  # [] int32
+
+
+class QueryBatch(struct.PyTreeNode):
+    """Pairs chosen for labelling, every leaf ``[S, M, ...]``."""
+
+    frames_0: Any
+    frames_1: Any
+    images_0: jax.Array  # uint8 [S, M, h, w, 3] at the oracle's size
+    images_1: jax.Array
+    progress_0: jax.Array  # [S, M] ground truth, for scripted teachers and metrics
+    progress_1: jax.Array
+
+
+class PebbleProgram:
+    """The RL-VLM-F functions for one task and configuration (see the module doc)."""
+
+    def __init__(self, task: Any, config: PebbleConfig, buffer_capacity: int, num_envs: int):
+        config.validate()
+        self.task, self.config = task, config
+        self.capacity = buffer_capacity
+        self.window = max(1, config.window_episodes * task.horizon * num_envs)
+        self.oracle_size = config.oracle_image_size or task.vlm_image_size
+
+    # ------------------------------------------------------------------ state
+    def reward_init(self, key: jax.Array) -> PebbleParams:
+        c, task = self.config, self.task
+        reward_state = rwd.create_reward_state(
+            key, (c.image_size, c.image_size, 3), network=c.network, n_members=c.ensemble,
+            learning_rate=c.reward_lr)
+        example = task.frame_state(jax.eval_shape(task.reset, jax.random.PRNGKey(0)))
+        example = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), example)
+        prefs = preferences.create(example, max(1, c.buffer_factor * c.budget))
+        return PebbleParams(
+            reward=reward_state, prefs=prefs, entropy=intrinsic.RunningMeanStd.create(),
+            reference=jnp.zeros((c.reference_size, task.observation_size), jnp.float32),
+            reference_count=jnp.zeros((), jnp.int32))
+
+    # ------------------------------------------------------------------ reward sources
+    def images(self, frames: Any, size: int) -> jax.Array:
+        return self.task.render(frames, size)
+
+    def frame_reward(self, params: PebbleParams, frames: Any) -> jax.Array:
+        return rwd.reward(params.reward, self.images(frames, self.config.image_size))
+
+    def learned_reward(self, params: PebbleParams, t: replay.Transition) -> jax.Array:
+        return self.frame_reward(params, t.next_frame)
+
+    def intrinsic_reward(self, params: PebbleParams, t: replay.Transition) -> jax.Array:
+        d = intrinsic.knn_distance(t.next_obs, params.reference, params.reference_count,
+                                   self.config.knn_k)
+        return d / jnp.maximum(params.entropy.std, 1e-8)
+
+    # ------------------------------------------------------------------ between chunks
+    def refresh_intrinsic(self, state: TrainState) -> TrainState:
+        return state.replace(seeds=jax.vmap(self._refresh_seed)(state.seeds))
+
+    def _refresh_seed(self, seed: SeedState) -> SeedState:
+        r = self.config.reference_size
+        data, size = seed.replay.data, seed.replay.size
+        rows = jnp.arange(r) % jnp.maximum(size, 1)  # the first rows (pre-training never wraps)
+        reference = data.next_obs[rows]
+        count = jnp.minimum(size, r)
+        distance = intrinsic.knn_distance(reference, reference, count, self.config.knn_k)
+        valid = jnp.arange(r) < count
+        stats = seed.reward_params.entropy.update(distance, valid)
+        params = seed.reward_params.replace(entropy=stats, reference=reference,
+                                            reference_count=count)
+        buffer = replay.relabel(seed.replay, self.intrinsic_reward, params,
+                                self.config.relabel_chunk)
+        return seed.replace(replay=buffer, reward_params=params)
+
+    def reset_critic(self, state: TrainState, key: jax.Array) -> TrainState:
+        """PEBBLE's reset after pre-training: fresh critics, targets and critic optimiser."""
+        keys = jax.random.split(key, state.seeds.sac.step.shape[0])
+        sac = jax.vmap(self._reset_seed_critic)(state.seeds.sac, keys)
+        return state.replace(seeds=state.seeds.replace(sac=sac))
+
+    def _reset_seed_critic(self, sac: learner.SACState, key: jax.Array) -> learner.SACState:
+        fresh = learner.init(key, self.task.observation_size, self.task.action_size, sac.config)
+        return sac.replace(critic_params=fresh.critic_params,
+                           target_critic_params=fresh.target_critic_params,
+                           critic_opt_state=fresh.critic_opt_state)
+
+    def learn(self, state: TrainState, pairs: preferences.LabelledPairs,
+              key: jax.Array) -> tuple[TrainState, dict]:
+        """Stores a session's labels, fits the ensemble, relabels the whole replay."""
+        keys = jax.random.split(key, state.seeds.sac.step.shape[0])
+        seeds, metrics = jax.vmap(self._learn_seed)(state.seeds, pairs, keys)
+        return state.replace(seeds=seeds), metrics
+
+    def _learn_seed(self, seed: SeedState, pairs: preferences.LabelledPairs, key: jax.Array):
+        c, params = self.config, seed.reward_params
+        prefs = preferences.add(params.prefs, pairs)
+        dataset = rwd.PreferenceDataset(
+            frames_0=self.images(prefs.frames_0, c.image_size),
+            frames_1=self.images(prefs.frames_1, c.image_size),
+            label=prefs.label, count=prefs.count)
+        reward_state, metrics = rwd.fit_loop(
+            params.reward, dataset, key, jnp.int32(c.reward_epochs),
+            jnp.float32(c.acc_threshold), c.reward_batch)
+        params = params.replace(reward=reward_state, prefs=prefs)
+        buffer = replay.relabel(seed.replay, self.learned_reward, params, c.relabel_chunk)
+        metrics = {**metrics, **preferences.label_accuracy(prefs)}
+        return seed.replace(replay=buffer, reward_params=params), metrics
+
+    def queries(self, state: TrainState, key: jax.Array) -> QueryBatch:
+        keys = jax.random.split(key, state.seeds.sac.step.shape[0])
+        return jax.vmap(self._seed_queries)(state.seeds, keys)
+
+    def _seed_queries(self, seed: SeedState, key: jax.Array) -> QueryBatch:
+        c, buf = self.config, seed.replay
+        frames = buf.data.next_frame
+
+        def score(i0, i1):
+            take = lambda i: self.images(jax.tree.map(lambda x: x[i], frames), c.image_size)  # noqa: E731
+            if c.query_method == "disagreement":
+                return rwd.preference_disagreement(seed.reward_params.reward, take(i0), take(i1))
+            return rwd.preference_entropy(seed.reward_params.reward, take(i0), take(i1))
+
+        i0, i1 = queries.select_pairs(key, c.query_method, c.queries_per_session,
+                                      buf.insert_pos, buf.size, self.capacity, self.window,
+                                      score=score, pool_multiplier=c.pool_multiplier)
+        f0 = jax.tree.map(lambda x: x[i0], frames)
+        f1 = jax.tree.map(lambda x: x[i1], frames)
+        return QueryBatch(f0, f1, self.images(f0, self.oracle_size),
+                          self.images(f1, self.oracle_size), self.progress(f0), self.progress(f1))
+
+    def progress(self, frames: Any) -> jax.Array:
+        """Ground-truth progress of frames [M, ...] (kinematics only)."""
+        return jax.vmap(lambda f: self.task._progress(self.task.frame_data(f)))(frames)
+
