@@ -38,7 +38,7 @@ import numpy as np
 
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop
-from rlvlmf_jax.sac import TrainConfig, Trainer, rollout
+from rlvlmf_jax.sac import Trainer, rollout
 
 
 def _floats(text: str) -> list[float]:
@@ -113,7 +113,7 @@ def run_e2e(args, base: cfg.RunConfig) -> list[dict]:
         row = {"seeds": s, "steps_per_seed": config.steps, "num_envs": config.train.num_envs,
                "updates_per_step": config.train.updates_per_step, "wall_s": round(wall, 1),
                "compile_s": round(result.compile_s, 1),
-               "env_steps_per_s": s * config.steps / wall}
+               "env_steps_per_s_end_to_end": s * config.steps / wall}
         for key, values in result.final_eval.items():
             row[key] = [float(v) for v in np.asarray(values)]
             row[f"{key}/mean"] = float(np.mean(values))
@@ -152,8 +152,8 @@ def main(argv=None) -> int:
         args.envs, args.utd, args.seeds = "8", "0.5", "1,4"
         args.chunk_steps, args.chunks = 64, 2
         if args.e2e:
-            args.steps, args.seeds = 4000, "1,2"
-            overrides = {"train.chunk_steps": 1000, "eval.every": 0, **overrides}
+            args.steps, args.seeds = 4096, "1,2"
+            overrides = {"train.chunk_steps": 1024, "eval.every": 0, **overrides}
     overrides.setdefault("log.progress", "false")
     if args.e2e:
         overrides["steps"] = args.steps

@@ -105,7 +105,7 @@ class DrawerOpen(sawyer.SawyerTask):
 def expert_policy(task: DrawerOpen, state: State) -> jax.Array:
     """Scripted expert (MetaWorld's drawer-open policy, made robust): claws open, move
     over the handle point, lower the hand until the rear claw is behind the bar, pull
-    along -y to the target.
+    along -y until the handle point is just inside the success radius, hold.
 
     Stateless, so it runs under jit and vmap. The hand counts as hooked while it is low
     and within a band around the handle point (it leads the bar by about a centimetre

@@ -17,8 +17,8 @@ are the current frame, as in MetaWorld.
 Success is counted once it has happened (``info['success']`` is 1.0 from the first
 successful step to the end of the episode). The authors' evaluation
 (``episode_success = max(episode_success, info['success'])``) and MetaWorld's benchmarks
-count an episode as solved if any step succeeds; with the per-step rule the drawer, for
-one, could be judged a failure for being pulled fully out after success.
+count an episode as solved if any step succeeds; with the per-step rule, a drawer opened
+and then nudged back in, or a ball knocked out of the goal, would count as a failure.
 """
 
 from __future__ import annotations

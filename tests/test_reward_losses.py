@@ -90,7 +90,8 @@ def test_integer_labels_work():
     li = jnp.array([0, 1], jnp.int32)
     lf = jnp.array([0.0, 1.0])
     m = jnp.ones(2, bool)
-    assert float(bradley_terry_loss(r0, r1, li, m)[0]) == float(bradley_terry_loss(r0, r1, lf, m)[0])
+    loss = jax.jit(lambda label: bradley_terry_loss(r0, r1, label, m)[0])
+    assert float(loss(li)) == float(loss(lf))
 
 
 def _tiny_net_value_and_grad(images):
@@ -100,29 +101,38 @@ def _tiny_net_value_and_grad(images):
     def loss(p, f0, f1, label, mask):
         return bradley_terry_loss(net.apply({"params": p}, f0), net.apply({"params": p}, f1),
                                   label, mask)[0]
-    return params, jax.jit(jax.value_and_grad(loss))
+    return params, jax.jit(jax.value_and_grad(loss)), lambda p, f: net.apply({"params": p}, f)
 
 
 def test_no_preference_labels_carry_no_gradient():
     rng = np.random.default_rng(1)
     f0 = jnp.asarray(rng.integers(0, 256, (6, 1, 48, 48, 3), np.uint8))
     f1 = jnp.asarray(rng.integers(0, 256, (6, 1, 48, 48, 3), np.uint8))
-    params, value_and_grad = _tiny_net_value_and_grad(f0[:, 0])
+    params, value_and_grad, net_apply = _tiny_net_value_and_grad(f0[:, 0])
     # only -1 labels (and a padded row): the gradient is exactly zero, loss 0
     label = jnp.full((6,), NO_PREFERENCE)
     mask = jnp.ones(6, bool).at[0].set(False)
     value, g = value_and_grad(params, f0, f1, label, mask)
     assert all(np.all(np.asarray(x) == 0.0) for x in jax.tree_util.tree_leaves(g))
     assert float(value) == 0.0
-    # mixed batch == the usable subset, for loss and gradient
+    # mixed batch == the usable subset alone (rows 0, 2, 3; the others absent, here as
+    # masked rows holding other images), for loss and gradient
     label = jnp.array([1.0, NO_PREFERENCE, 0.0, EQUAL, NO_PREFERENCE, 1.0])
     mask = jnp.array([True, True, True, True, True, False])  # last row is padding
-    keep = np.array([0, 2, 3])
     v_mixed, g_mixed = value_and_grad(params, f0, f1, label, mask)
-    v_sub, g_sub = value_and_grad(params, f0[keep], f1[keep], label[keep], jnp.ones(3, bool))
+    absent = np.array([1, 4, 5])
+    subset = (f0.at[absent].set(f1[absent]), f1.at[absent].set(f0[absent]),
+              label.at[absent].set(0.0), jnp.ones(6, bool).at[absent].set(False))
+    v_sub, g_sub = value_and_grad(params, *subset)
     np.testing.assert_allclose(float(v_mixed), float(v_sub), rtol=1e-6)
     jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7),
                            g_mixed, g_sub)
+    # ... and the subset's loss is the mean over its 3 pairs (numpy reference)
+    r = jax.jit(lambda p, f: net_apply(p, f))(params, jnp.concatenate([f0, f1]))
+    keep = np.array([0, 2, 3])
+    want = np_bt_loss(np.asarray(r[:6])[keep], np.asarray(r[6:])[keep], np.asarray(label)[keep],
+                      np.ones(3, bool))
+    np.testing.assert_allclose(float(v_mixed), want, rtol=1e-5)
 
 
 def test_equal_label_is_minimised_at_one_half():

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import rlvlmf_jax.reward as R
-from rlvlmf_jax.reward import (ResNet18, RewardCNN, apply_ensemble, cnn_visible_extent,
+from rlvlmf_jax.reward.networks import max_pool_3x3_s2
+from rlvlmf_jax.reward import (Conv2D, ResNet18, RewardCNN, apply_ensemble, cnn_visible_extent,
                                create_reward_state, disagreement, pair_accuracy, predict,
                                preference_disagreement, preference_entropy, preference_probs,
                                rankdata, reward, spearman)
@@ -54,28 +55,29 @@ def test_cnn_shapes_range_and_visible_extent():
     assert out[0] == out[1]
 
 
-@pytest.mark.parametrize("net_fn,side", [
-    (lambda impl: RewardCNN(channels=(4, 8, 8, 8), conv_impl=impl), 48),
-    # stem, max pool, identity and projection blocks; the full depth is checked below
-    (lambda impl: ResNet18(width=8, stage_sizes=(1, 1), num_groups=4, conv_impl=impl), 32),
-])
-def test_conv_impls_agree(net_fn, side):
-    x = jnp.asarray(_images(1, 4, side=side))
-    fast, native = net_fn("im2col"), net_fn("xla")
-    variables = jax.jit(native.init)(jax.random.key(1), x)
-    assert set(variables) == {"params"}  # GroupNorm: no batch statistics, a pure function
-    assert jax.tree_util.tree_structure(jax.eval_shape(fast.init, jax.random.key(1), x)) == \
-        jax.tree_util.tree_structure(variables)
-    a = jax.jit(fast.apply)(variables, x)
-    b = jax.jit(native.apply)(variables, x)
-    assert a.shape == (4,)
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
+def test_conv_impls_agree():
+    x = jnp.asarray(_images(1, 4, side=23)).astype(jnp.float32) / 255.0
+    # the convolutions the two networks use: (kernel, stride, padding)
+    for k, s, p in [(5, 3, 0), (3, 2, 0), (3, 1, 1), (3, 2, 1), (1, 2, 0), (7, 2, 3)]:
+        fast, native = Conv2D(6, k, s, p, impl="im2col"), Conv2D(6, k, s, p, impl="xla")
+        variables = jax.jit(native.init)(jax.random.key(k), x)
+        a, b = jax.jit(fast.apply)(variables, x), jax.jit(native.apply)(variables, x)
+        assert a.shape == b.shape == (4, (23 + 2 * p - k) // s + 1, (23 + 2 * p - k) // s + 1, 6)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+    pools = [jax.jit(lambda x, i=i: max_pool_3x3_s2(x, i))(x) for i in ("im2col", "xla")]
+    np.testing.assert_array_equal(np.asarray(pools[0]), np.asarray(pools[1]))
+    # and the whole CNN
+    x8 = jnp.asarray(_images(1, 4))
+    fast, native = (RewardCNN(channels=(4, 8, 8, 8), conv_impl=i) for i in ("im2col", "xla"))
+    variables = jax.jit(native.init)(jax.random.key(1), x8)
+    np.testing.assert_allclose(np.asarray(jax.jit(fast.apply)(variables, x8)),
+                               np.asarray(jax.jit(native.apply)(variables, x8)), atol=2e-5)
 
 
 def test_resnet18_architecture():
     net = ResNet18()  # standard widths 64..512, blocks [2, 2, 2, 2]
     shapes = jax.eval_shape(net.init, jax.random.key(0), jnp.zeros((1, 96, 96, 3), jnp.uint8))
-    assert set(shapes) == {"params"}
+    assert set(shapes) == {"params"}  # GroupNorm: no batch statistics, a pure function
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(shapes))
     # torchvision's resnet18 has 11,689,512 params with a 1000-way head: 512*999 + 999 fewer
     # here (Dense(1)); GroupNorm has the same scale/bias count as BatchNorm.

@@ -30,7 +30,10 @@ def predict(state: RewardState, frames: jax.Array, chunk_size: int | None = None
         return apply_ensemble(state.net, state.params, frames, mode=state.member_mode)
     lead = frames.shape[:-3]
     flat = frames.reshape((-1,) + frames.shape[-3:])
-    score = lambda x: apply_ensemble(state.net, state.params, x, mode=state.member_mode)  # noqa: E731
+
+    def score(x):  # one frame [h, w, 3] -> [M]; lax.map vmaps it over each chunk
+        return apply_ensemble(state.net, state.params, x, mode=state.member_mode)
+
     per_frame = jax.lax.map(score, flat, batch_size=chunk_size)  # [N, M]
     return per_frame.T.reshape((state.n_members,) + lead)
 

@@ -111,7 +111,7 @@ def score_regression_loss(rewards: jax.Array, score: jax.Array,
 
     The network's tanh output ``r`` in ``[-1, 1]`` is read as the score ``(r + 1) / 2`` in
     ``[0, 1]`` so targets at 0 and 1 are reachable; the reward used for RL is ``r``
-    itself (an affine map of the score, which leaves the optimal policy unchanged).
+    itself, ``2 * score - 1`` (a positive affine map of the predicted score).
     """
     w = mask.astype(jnp.float32)
     err = score_to_unit(rewards) - score.astype(jnp.float32)

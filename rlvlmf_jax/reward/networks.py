@@ -17,9 +17,13 @@ Two bodies, both ending in ``Dense(1)`` and ``tanh`` as the authors' code does:
 Both accept any leading batch shape (``[..., h, w, 3]`` -> ``[...]``). uint8 input is
 scaled to ``[0, 1]``; floating input is taken to be in ``[0, 1]`` already.
 
+Convolutions are :class:`Conv2D`: the native XLA convolution on GPU, strided slices +
+one matmul on CPU (same numbers and params; XLA:CPU's convolution gradients are ~30x
+slower inside loops, see :func:`default_conv_impl`).
+
 Ensembles: :func:`init_ensemble` vmaps ``init`` over one key per member, and
 :func:`apply_ensemble` maps ``apply`` over the stacked params, giving ``[M, ...]``
-(vmapped, or unrolled over members on the CPU where that is faster: :func:`map_members`).
+(vmapped on GPU, one member at a time with ``lax.map`` on CPU: :func:`map_members`).
 """
 
 from __future__ import annotations

@@ -93,6 +93,15 @@ def create_reward_state(key: jax.Array, image_shape: Sequence[int], *,
                        member_mode=member_mode or default_member_mode())
 
 
+def _reward_stats(r: jax.Array, mask: jax.Array) -> dict:
+    """Mean and std of per-frame rewards ``r [B, ...]`` over the real rows ``mask [B]``."""
+    w = jnp.broadcast_to(mask.reshape(mask.shape + (1,) * (r.ndim - 1)), r.shape)
+    w = w.astype(jnp.float32)
+    n = jnp.maximum(w.sum(), 1.0)
+    mean = jnp.sum(w * r) / n
+    return {"r_mean": mean, "r_std": jnp.sqrt(jnp.sum(w * (r - mean) ** 2) / n)}
+
+
 def _member_loss(net: nn.Module, params: Any, batch: Batch) -> tuple[jax.Array, dict]:
     """Loss of one member on its batch (no member axis)."""
     apply = lambda x: net.apply({"params": params}, x)  # noqa: E731
@@ -101,12 +110,13 @@ def _member_loss(net: nn.Module, params: Any, batch: Batch) -> tuple[jax.Array, 
         loss = score_regression_loss(r, batch.score, batch.mask)
         n = batch.mask.astype(jnp.float32).sum()
         return loss, {"loss": loss, "acc": jnp.zeros(()), "n_labels": n, "n_hard": n,
-                      "r_mean": jnp.mean(r), "r_std": jnp.std(r)}
+                      **_reward_stats(r, batch.mask)}
     both = apply(jnp.concatenate([batch.frames_0, batch.frames_1], axis=0))
     r0, r1 = jnp.split(both, 2, axis=0)
     loss, aux = bradley_terry_loss(r0, r1, batch.label, batch.mask)
     return loss, {"loss": loss, "acc": aux.accuracy, "n_labels": aux.n_labels,
-                  "n_hard": aux.n_hard, "r_mean": jnp.mean(both), "r_std": jnp.std(both)}
+                  "n_hard": aux.n_hard,
+                  **_reward_stats(both, jnp.concatenate([batch.mask, batch.mask]))}
 
 
 def _is_per_member(batch: Batch) -> bool:
@@ -141,9 +151,10 @@ def update(state: RewardState, batch: Batch) -> tuple[RewardState, dict]:
     with one (``label [M, B]``, ``frames_0 [M, B, ...]``) member ``m`` trains on
     ``batch[m]`` only, as PEBBLE trains members on independent shuffles.
     Metrics (means over members unless named): ``reward/loss``, ``reward/acc``
-    (hard labels ranked correctly, before the step), ``reward/acc_min``,
-    ``reward/n_labels``, ``reward/grad_norm``, ``reward/r_mean``, ``reward/r_std``,
-    ``reward/step``.
+    (hard labels ranked correctly, before the step; 0 for a member with none),
+    ``reward/acc_min`` (worst member), ``reward/n_labels`` (pairs with weight),
+    ``reward/n_hard``, ``reward/grad_norm`` (per member), ``reward/r_mean`` and
+    ``reward/r_std`` (per-frame rewards of real rows), ``reward/step``.
     """
     state, metrics, _ = _update(state, batch)
     return state, metrics
