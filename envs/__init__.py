@@ -13,6 +13,9 @@ _REGISTRY: dict[str, str] = {
     "drawer-open": "rlvlmf_jax.envs.drawer_open:DrawerOpen",
     "soccer": "rlvlmf_jax.envs.soccer:Soccer",
     "sweep-into": "rlvlmf_jax.envs.sweep_into:SweepInto",
+    "rope-straighten": "rlvlmf_jax.envs.rope_straighten:RopeStraighten",
+    "cloth-fold": "rlvlmf_jax.envs.cloth_fold:ClothFold",
+    "pass-water": "rlvlmf_jax.envs.pass_water:PassWater",
 }
 
 

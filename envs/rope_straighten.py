@@ -118,7 +118,7 @@ class RopeStraighten(Task):
         At reset every joint bends by a curl drawn from ``curl`` (rad, either sense) plus
         uniform noise of half-width ``bend_noise``: an arc whose ends are 0.3-0.8 of the
         rope length apart, so no episode starts solved."""
-        super().__init__(rope_xml(n_links, length, radius, stiffness, damping), n_substeps=10)
+        super().__init__(rope_xml(n_links, length, radius, stiffness, damping), n_substeps=5)
         self.n_links, self.length, self.radius = int(n_links), float(length), float(radius)
         self.curl, self.bend_noise = tuple(map(float, curl)), float(bend_noise)
         m = self.mj_model

@@ -3,6 +3,7 @@
 import ast
 import pathlib
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -55,17 +56,27 @@ def test_cnn_shapes_range_and_visible_extent():
     assert out[0] == out[1]
 
 
+class _ConvZoo(nn.Module):
+    """The convolutions (kernel, stride, padding) and pool the two networks use."""
+
+    impl: str
+
+    @nn.compact
+    def __call__(self, x):
+        outs = [Conv2D(6, k, s, p, impl=self.impl)(x)
+                for k, s, p in [(5, 3, 0), (3, 2, 0), (3, 1, 1), (3, 2, 1), (1, 2, 0), (7, 2, 3)]]
+        return outs + [max_pool_3x3_s2(x, self.impl)]
+
+
 def test_conv_impls_agree():
     x = jnp.asarray(_images(1, 4, side=23)).astype(jnp.float32) / 255.0
-    # the convolutions the two networks use: (kernel, stride, padding)
-    for k, s, p in [(5, 3, 0), (3, 2, 0), (3, 1, 1), (3, 2, 1), (1, 2, 0), (7, 2, 3)]:
-        fast, native = Conv2D(6, k, s, p, impl="im2col"), Conv2D(6, k, s, p, impl="xla")
-        variables = jax.jit(native.init)(jax.random.key(k), x)
-        a, b = jax.jit(fast.apply)(variables, x), jax.jit(native.apply)(variables, x)
-        assert a.shape == b.shape == (4, (23 + 2 * p - k) // s + 1, (23 + 2 * p - k) // s + 1, 6)
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
-    pools = [jax.jit(lambda x, i=i: max_pool_3x3_s2(x, i))(x) for i in ("im2col", "xla")]
-    np.testing.assert_array_equal(np.asarray(pools[0]), np.asarray(pools[1]))
+    fast, native = _ConvZoo("im2col"), _ConvZoo("xla")
+    variables = jax.jit(native.init)(jax.random.key(1), x)
+    a, b = jax.jit(fast.apply)(variables, x), jax.jit(native.apply)(variables, x)
+    assert [o.shape[1] for o in b] == [7, 11, 23, 12, 12, 12, 12]
+    for u, v in zip(a, b):
+        assert u.shape == v.shape
+        np.testing.assert_allclose(np.asarray(u), np.asarray(v), atol=1e-5)
     # and the whole CNN
     x8 = jnp.asarray(_images(1, 4))
     fast, native = (RewardCNN(channels=(4, 8, 8, 8), conv_impl=i) for i in ("im2col", "xla"))

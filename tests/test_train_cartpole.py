@@ -5,7 +5,8 @@ envs, 0.5 updates per env step = 4.5k updates after 1k random steps), 128x128 ML
 batch 256, lr 1e-3, 2 seeds vmapped. Criterion: the deterministic policy's success
 rate (pole within 12 degrees and cart on the track for all 100 steps, 10 random
 initial states per seed) averages at least 0.8 over the seeds. Measured on the
-shared 2-core CPU: see docs/training.md (about 2-3 minutes wall, compile included).
+shared 2-core CPU under load (load average 5-9): 190-210 s wall, 70-80 s of it
+compiling, both seeds at 1.0; about half that on an idle machine (docs/training.md).
 """
 
 from __future__ import annotations

@@ -17,7 +17,6 @@ from __future__ import annotations
 import functools
 
 import jax
-import jax.numpy as jnp
 
 from rlvlmf_jax.reward.networks import apply_ensemble
 from rlvlmf_jax.reward.trainer import RewardState

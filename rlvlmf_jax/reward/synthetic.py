@@ -18,7 +18,7 @@ def progress_bar_frames(progress: Any, size: int = 64, seed: int = 0) -> np.ndar
     rng = np.random.default_rng(seed)
     n = progress.shape[0]
     frames = np.empty((n, size, size, 3), np.uint8)
-    frames[:] = rng.integers(20, 40, (n, 1, 1, 3), dtype=np.uint8)
+    frames[:] = rng.integers(20, 28, (n, 1, 1, 3), dtype=np.uint8)
     lengths = np.round(progress * size).astype(int)
     top, bottom = size // 3, 2 * size // 3
     for k, length in enumerate(lengths):
