@@ -90,7 +90,9 @@ class ClothFold(ParticleTask):
         super().__init__(xml, n_substeps=1)
         self.n, self.size = int(n), float(size)
         self.spacing = self.size / (self.n - 1)
-        self.thickness = self.spacing  # collision distance between layers and to the table
+        # collision distance between layers (and twice the height above the table): at
+        # 0.8 spacing a particle cannot slip through the gap between four others
+        self.thickness = 0.8 * self.spacing
         self.iterations, self.friction = int(iterations), float(friction)
         self.lift, self.substeps, self.sub_dt = float(lift), int(substeps), float(dt)
         self.self_collision, self.randomize = bool(self_collision), bool(randomize)
@@ -149,11 +151,11 @@ class ClothFold(ParticleTask):
         """One PBD substep (Mueller 2007, Algorithm 1) with the corner pinned while held."""
         dt = self.sub_dt
         w = jnp.ones(self.n * self.n).at[self._corner].set(jnp.where(held, 0.0, 1.0))
-        v = phys.v + dt * pbd.GRAVITY
-        v = v * (1.0 - 0.01)  # a little air damping, so the cloth settles
+        floor = self.thickness / 2
+        v = pbd.table_friction(phys.x, phys.v, floor, self.friction)
+        v = (v + dt * pbd.GRAVITY) * (1.0 - 0.01)  # a little air damping, so it settles
         p = phys.x + dt * v
         p = jnp.where(held, p.at[self._corner].set(picker), p)
-        floor = self.thickness / 2
         rc = jnp.asarray(self._rc)
 
         def near_in_grid(i, j):
@@ -172,7 +174,7 @@ class ClothFold(ParticleTask):
         p = jax.lax.fori_loop(0, self.iterations, sweep, p)
         if self.self_collision:
             p = pbd.self_collide(p, w, cand, near_in_grid, self.thickness)
-        p = pbd.table_contact(phys.x, p, floor, self.friction)
+        p = p.at[:, 2].set(jnp.maximum(p[:, 2], floor))
         p = jnp.where(held, p.at[self._corner].set(picker), p)
         return ClothPhysics(x=p, v=(p - phys.x) / dt, picker=picker)
 

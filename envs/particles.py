@@ -13,7 +13,7 @@ scene kept only for the rigid parts and the picture.
   Stiffness is corrected for the iteration count, ``k' = 1 - (1 - k)^(1/iters)``
   (Mueller 2007, sec. 3.3), so a cloth behaves the same for any ``iterations``.
   Self-collision uses a spatial hash rebuilt once per substep (`hash_neighbors`);
-  the table is a half-space with Coulomb-like friction.
+  the table is a half-space with friction on resting particles' velocity.
 * Fluid: position-based fluids (Macklin & Mueller 2013, "Position Based Fluids"):
   a density constraint per particle with the poly6 / spiky kernels, the relaxation
   ``eps`` of eq. 11, the artificial pressure ``s_corr`` of eq. 13 against clumping
@@ -154,19 +154,18 @@ def self_collide(x, w, cand, exclude, dist: float) -> jax.Array:
     return x + push / jnp.maximum(jnp.sum(valid, 1, keepdims=True), 1)
 
 
-def table_contact(x_prev, x, floor: float, friction: float):
-    """Keeps particles above ``floor`` and applies friction to those touching it.
+def table_friction(x: jax.Array, v: jax.Array, floor: float, friction: float) -> jax.Array:
+    """Velocities with friction applied to particles resting on the table.
 
-    Position-based friction (Macklin et al. 2014, sec. 6.1 simplified): a particle
-    in contact loses ``friction`` of its tangential displacement this substep.
+    A particle at most a hair above ``floor`` keeps ``1 - friction`` of its tangential
+    velocity. It acts on the velocity *before* prediction (Mueller 2007, sec. 3.5:
+    velocity damping/friction in the velocity update), so it slows inertial sliding but
+    never undoes the constraint projections of the same substep -- which a friction
+    applied to the projected positions would, freezing stretch into cloth on a table.
     """
-    below = x[:, 2] < floor
-    x = x.at[:, 2].set(jnp.maximum(x[:, 2], floor))
-    touch = (x[:, 2] <= floor + 1e-5)[:, None]
-    tangential = (x - x_prev) * jnp.array([1.0, 1.0, 0.0])
-    x = jnp.where(touch, x - friction * tangential, x)
-    del below
-    return x
+    touch = (x[:, 2] <= floor + 1e-4)[:, None]
+    keep = jnp.array([1.0 - friction, 1.0 - friction, 1.0])
+    return jnp.where(touch, v * keep, v)
 
 
 # ============================================================================ fluid

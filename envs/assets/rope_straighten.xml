@@ -4,7 +4,7 @@
      Contacts: only rope-table pairs exist (rope geoms have contype 1, conaffinity 0; the
      table has contype 0, conaffinity 1), so MJX (no broad phase) checks n_links pairs. -->
 <mujoco model="rope_straighten">
-  <option timestep="0.01" integrator="Euler" solver="CG" cone="pyramidal" iterations="8" ls_iterations="8"/>
+  <option timestep="0.01" integrator="Euler" solver="Newton" cone="pyramidal" iterations="4" ls_iterations="6"/>
   <visual>
     <global offwidth="640" offheight="640"/>
   </visual>

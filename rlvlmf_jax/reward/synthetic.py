@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 
-def progress_bar_frames(progress: Any, size: int = 64, seed: int = 0) -> np.ndarray:
+def progress_bar_frames(progress: Any, size: int = 48, seed: int = 0) -> np.ndarray:
     """uint8 ``[N, size, size, 3]`` frames whose bar length is ``progress [N]`` x width."""
     progress = np.clip(np.asarray(progress, np.float64).ravel(), 0.0, 1.0)
     rng = np.random.default_rng(seed)
