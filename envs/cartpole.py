@@ -38,7 +38,7 @@ class CartPole(Task):
     horizon = 100
     camera = "track"
     hidden_groups = ()
-    image_size = 64
+    image_size = 48  # the authors' CNN sees every pixel at 47-48 px (at 64 it ignores 47-63)
     vlm_image_size = 200
     success_rule = (
         "the pole stays within 12 degrees of upright and the cart within 2.4 m of the "

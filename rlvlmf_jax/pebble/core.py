@@ -57,8 +57,9 @@ class PebbleConfig:
     """disagreement/entropy: candidates scored per pair chosen."""
     window_episodes: int = 100
     """Pairs are drawn from this many most recent episodes (per seed)."""
-    image_size: int = 64
-    """Side of the images the reward model sees (re-rendered from state)."""
+    image_size: int = 48
+    """Side of the images the reward model sees (re-rendered from state); the authors'
+    CNN uses every pixel at 47-48, 71-72 or 95-96 px (see reward.cnn_visible_extent)."""
     oracle_image_size: int = 0
     """Side of the images the teacher sees (0: the task's VLM size)."""
     network: str = "cnn"
