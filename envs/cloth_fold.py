@@ -9,17 +9,17 @@ corner to ``lift`` m, carries it to the place location, lowers it, lets go and l
 the cloth settle, all inside the step (``substeps`` PBD substeps).
 
 Cloth physics is ``envs/particles.py``: PBD stretch, shear and bending constraints,
-gravity, table contact with friction and self-collision through a spatial hash.
+long-range tethers to the held corner, gravity, table contact with friction and
+self-collision through a spatial hash.
 
 * observation: picker xyz + the 8 x 8 subsampled particles (rows and columns at
   ``round(linspace(0, n - 1, 8))``, so the four corners are included): 195-d.
 * GT progress (the issue's definition): for every particle ``(r, c)`` of the moved
-  half (``r + c < n - 1``), its distance to its mirror partner across the fold line
-  ``(n - 1 - c, n - 1 - r)``; the mean, normalised by its value for the flat cloth:
-  ``progress = 1 - mean / mean_flat`` (1 = perfect fold, 0 = untouched).
-* success: progress >= ``SUCCESS_PROGRESS`` after the step (the authors' threshold on
-  their normalised performance was 0.9; here the two layers lie a cloth thickness
-  apart, which alone costs about 0.05, so 0.85 is the same standard).
+  half (``r + c < n - 1``), its horizontal distance to its mirror partner across the
+  fold line, ``(n - 1 - c, n - 1 - r)``; the mean, normalised by its value for the flat
+  cloth: ``progress = 1 - mean / mean_flat`` (1 = perfect fold, 0 = untouched).
+* success: progress >= ``SUCCESS_PROGRESS`` = 0.9 after the step (the authors' threshold
+  on their normalised performance).
 * randomisation: the cloth's centre (+-3 cm) and orientation (+-15 degrees).
 """
 
@@ -38,7 +38,11 @@ from rlvlmf_jax.envs.particle_task import ParticleTask
 from rlvlmf_jax.render import particles as splat
 
 PLACE_RANGE = 0.35  # action [-1, 1]^2 -> place xy in [-0.35, 0.35]^2 m
-SUCCESS_PROGRESS = 0.85
+SUCCESS_PROGRESS = 0.9
+HASH_PER_CELL = 6  # particles read per hash cell: two layers of cloth fit easily
+HASH_LOAD = 8  # hash table size per particle: few collisions between cells
+PARTNERS = 8  # nearest collision partners kept per particle and substep
+EXPERT_INSET = 0.02  # m: the expert's place point falls short of the far corner by this
 FRONT = (0.93, 0.72, 0.22)  # the cloth's top side
 BACK = (0.80, 0.30, 0.22)  # its underside, seen once folded over
 
@@ -59,6 +63,7 @@ class ClothPhysics:
     x: jax.Array  # [N, 3] particle positions
     v: jax.Array  # [N, 3] particle velocities
     picker: jax.Array  # [3] picker position
+    contact: jax.Array  # [N] int32 cloth-cloth contacts in the last substep (for friction)
 
 
 @struct.dataclass
@@ -76,8 +81,8 @@ class ClothFold(ParticleTask):
     image_size = 64
     vlm_image_size = 300
     success_rule = (
-        "1 - mean distance of the moved half's particles to their mirror partners across "
-        "the diagonal / its flat-cloth value >= 0.85"
+        "1 - mean horizontal distance of the moved half's particles to their mirror "
+        "partners across the diagonal / its flat-cloth value >= 0.9"
     )
 
     def __init__(self, n: int = 40, size: float = 0.39, stiffness=(1.0, 0.9, 0.3), iterations: int = 8,
@@ -92,7 +97,7 @@ class ClothFold(ParticleTask):
         self.spacing = self.size / (self.n - 1)
         # collision distance between layers (and twice the height above the table): at
         # 0.8 spacing a particle cannot slip through the gap between four others
-        self.thickness = 0.8 * self.spacing
+        self.thickness = 1.0 * self.spacing
         self.iterations, self.friction = int(iterations), float(friction)
         self.lift, self.substeps, self.sub_dt = float(lift), int(substeps), float(dt)
         self.self_collision, self.randomize = bool(self_collision), bool(randomize)
@@ -103,7 +108,8 @@ class ClothFold(ParticleTask):
         self._half = np.nonzero(moved)[0]
         self._mirror = ((self.n - 1 - c) * self.n + (self.n - 1 - r))[moved]
         rest = self._rest_grid()
-        self._flat_dist = float(np.mean(np.linalg.norm(rest[self._half] - rest[self._mirror], axis=-1)))
+        self._tether_rest = np.linalg.norm(rest - rest[0], axis=-1).astype(np.float32)
+        self._flat_dist = float(np.mean(np.linalg.norm(rest[self._half, :2] - rest[self._mirror, :2], axis=-1)))
         sub = np.round(np.linspace(0, self.n - 1, 8)).astype(int)
         self._obs_idx = (sub[:, None] * self.n + sub[None, :]).ravel()
         self._corner, self._far_corner = 0, self.n * self.n - 1
@@ -132,7 +138,8 @@ class ClothFold(ParticleTask):
             off = jax.random.uniform(k_off, (2,), minval=-0.03, maxval=0.03)
             rot = jnp.array([[jnp.cos(a), -jnp.sin(a)], [jnp.sin(a), jnp.cos(a)]])
             x = x.at[:, :2].set(x[:, :2] @ rot.T + off)
-        return ClothPhysics(x=x, v=jnp.zeros_like(x), picker=x[self._corner])
+        return ClothPhysics(x=x, v=jnp.zeros_like(x), picker=x[self._corner],
+                            contact=jnp.zeros(x.shape[0], jnp.int32))
 
     def _picker_path(self, i: jax.Array, start: jax.Array, place: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Picker position and whether it still holds the corner at substep ``i``:
@@ -152,31 +159,34 @@ class ClothFold(ParticleTask):
         dt = self.sub_dt
         w = jnp.ones(self.n * self.n).at[self._corner].set(jnp.where(held, 0.0, 1.0))
         floor = self.thickness / 2
-        v = pbd.table_friction(phys.x, phys.v, floor, self.friction)
+        v = pbd.table_friction(phys.x, phys.v, floor, self.friction, phys.contact > 0)
         v = (v + dt * pbd.GRAVITY) * (1.0 - 0.01)  # a little air damping, so it settles
         p = phys.x + dt * v
         p = jnp.where(held, p.at[self._corner].set(picker), p)
+        wg = w.reshape(self.n, self.n)
+        tether_rest = jnp.asarray(self._tether_rest)
         rc = jnp.asarray(self._rc)
 
-        def near_in_grid(i, j):
+        def near_in_grid(i, j):  # grid neighbours: kept apart by the constraints instead
             return jnp.all(jnp.abs(rc[i] - rc[j]) <= 1, -1)
 
-        cand = None
-        if self.self_collision:
-            cand = pbd.hash_neighbors(p, self.thickness, per_cell=3, table=2 * self.n * self.n)
+        if self.self_collision:  # partners found once per substep, within reach of a step
+            reach = 1.5 * self.thickness
+            cand = pbd.hash_neighbors(p, reach, HASH_PER_CELL, HASH_LOAD * self.n * self.n + 1)
+            partners = pbd.prune_candidates(p, cand, near_in_grid, reach, PARTNERS)
 
-        wg = w.reshape(self.n, self.n)
-
-        def sweep(_, p):
+        def sweep(_, carry):
+            p, _ = carry
             g = pbd.project_grid(p.reshape(self.n, self.n, 3), wg, self.passes).reshape(-1, 3)
-            return g.at[:, 2].set(jnp.maximum(g[:, 2], floor))
+            g = jnp.where(held, pbd.tether(g, w, picker, tether_rest), g)
+            count = jnp.zeros(g.shape[0], jnp.int32)
+            if self.self_collision:  # a constraint like the others (Mueller 2007, sec. 3.4)
+                g, count = pbd.self_collide(g, w, partners, self.thickness)
+            return g.at[:, 2].set(jnp.maximum(g[:, 2], floor)), count
 
-        p = jax.lax.fori_loop(0, self.iterations, sweep, p)
-        if self.self_collision:
-            p = pbd.self_collide(p, w, cand, near_in_grid, self.thickness)
-        p = p.at[:, 2].set(jnp.maximum(p[:, 2], floor))
+        p, contact = jax.lax.fori_loop(0, self.iterations, sweep, (p, jnp.zeros(p.shape[0], jnp.int32)))
         p = jnp.where(held, p.at[self._corner].set(picker), p)
-        return ClothPhysics(x=p, v=(p - phys.x) / dt, picker=picker)
+        return ClothPhysics(x=p, v=(p - phys.x) / dt, picker=picker, contact=contact)
 
     def _advance(self, phys: ClothPhysics, action: jax.Array) -> ClothPhysics:
         place = action * PLACE_RANGE
@@ -191,8 +201,12 @@ class ClothFold(ParticleTask):
 
     # ---------------------------------------------------------------- ground truth
     def fold_distance(self, x: jax.Array) -> jax.Array:
-        """Mean distance of the moved half's particles to their mirror partners (m)."""
-        return jnp.mean(jnp.linalg.norm(x[self._half] - x[self._mirror], axis=-1))
+        """Mean horizontal distance of the moved half's particles to their mirror
+        partners (m). Horizontal, because a folded layer lies one cloth thickness above
+        its partner: in 3-D a perfect fold would score ``thickness / flat`` short of 1
+        and the score would depend on the particle resolution."""
+        d = x[self._half, :2] - x[self._mirror, :2]
+        return jnp.mean(jnp.sqrt(jnp.sum(d * d, -1) + 1e-12))
 
     def _progress_p(self, phys: ClothPhysics) -> jax.Array:
         return 1.0 - self.fold_distance(phys.x) / self._flat_dist
@@ -212,10 +226,10 @@ class ClothFold(ParticleTask):
         data = self.scene_data(frame.picker[None])
         scene = renderer.render(data)
         fovy = float(self.mj_model.cam_fovy[renderer.camera_id])
-        k = splat.footprint(renderer, fovy, 0.75 * self.spacing, min_distance=0.6)
+        k = splat.footprint(renderer, fovy, 0.85 * self.spacing, min_distance=0.6)
         grid = frame.x.reshape(self.n, self.n, 3)
         normals = -splat.grid_normals(grid).reshape(-1, 3)  # +z for the flat cloth
-        layer = splat.splat(renderer, fovy, data, frame.x, 0.75 * self.spacing, FRONT, k,
+        layer = splat.splat(renderer, fovy, data, frame.x, 0.85 * self.spacing, FRONT, k,
                             surface_normals=normals, back_color=BACK)
         return splat.composite(scene.rgb, scene.depth, layer)
 
@@ -223,8 +237,11 @@ class ClothFold(ParticleTask):
 def expert_policy(task: ClothFold, state, key: jax.Array | None = None) -> jax.Array:
     """Scripted expert: place the held corner on the opposite (bottom-right) corner.
 
-    The observation's last subsampled particle is grid (n-1, n-1); its xy over
-    ``PLACE_RANGE`` is the action. ``key`` is unused (deterministic)."""
+    The observation's first and last subsampled particles are grid (0, 0) and
+    (n-1, n-1). The place point is the far corner pulled ``EXPERT_INSET`` m back
+    along the diagonal: once released, the folded layer slides outwards by about that
+    much as the crease relaxes. ``key`` is unused (deterministic)."""
     del key
-    far = state.obs[-3:-1]
-    return jnp.clip(far / PLACE_RANGE, -1.0, 1.0)
+    near, far = state.obs[3:5], state.obs[-3:-1]
+    diag = (near - far) / jnp.maximum(jnp.linalg.norm(near - far), 1e-6)
+    return jnp.clip((far + EXPERT_INSET * diag) / PLACE_RANGE, -1.0, 1.0)

@@ -12,12 +12,14 @@ scene kept only for the rigid parts and the picture.
   projection and one scatter (`edge_colors` builds the colouring once, in numpy).
   Stiffness is corrected for the iteration count, ``k' = 1 - (1 - k)^(1/iters)``
   (Mueller 2007, sec. 3.3), so a cloth behaves the same for any ``iterations``.
-  Self-collision uses a spatial hash rebuilt once per substep (`hash_neighbors`);
+  Long-range tethers to a pinned particle (Kim et al. 2012) keep a large cloth
+  from stretching when it hangs from one point. Self-collision uses a spatial hash
+  rebuilt once per substep (`hash_neighbors`);
   the table is a half-space with friction on resting particles' velocity.
 * Fluid: position-based fluids (Macklin & Mueller 2013, "Position Based Fluids"):
-  a density constraint per particle with the poly6 / spiky kernels, the relaxation
-  ``eps`` of eq. 11, the artificial pressure ``s_corr`` of eq. 13 against clumping
-  and XSPH viscosity. A glass of a few hundred particles is small, so neighbours are
+  a density constraint per particle with the poly6 / spiky kernels (unilateral:
+  only compression is corrected), the relaxation ``eps`` of eq. 11, the artificial
+  pressure ``s_corr`` of eq. 13 and XSPH viscosity. A glass of a few hundred particles is small, so neighbours are
   all pairs (an [N, N] block per environment, which a GPU eats whole); the
   container's walls are boxes handled as position projections in the glass frame.
 
@@ -108,6 +110,19 @@ def grid_strain(x: jax.Array, passes) -> jax.Array:
     return worst
 
 
+def tether(x: jax.Array, w: jax.Array, anchor: jax.Array, rest: jax.Array) -> jax.Array:
+    """Long-range attachments (Kim, Chentanez & Mueller 2012): no particle may be farther
+    from the pinned ``anchor`` [3] than its rest distance ``rest`` [N] to it.
+
+    Unilateral and one projection per particle, so it costs O(N) and removes the
+    stretch a few Gauss-Seidel sweeps leave in a large cloth hanging from one point.
+    """
+    d = x - anchor
+    r = jnp.sqrt(jnp.sum(d * d, -1) + 1e-12)
+    over = jnp.maximum(r - rest, 0.0) * (w > 0)
+    return x - (over / r)[:, None] * d
+
+
 def hash_neighbors(x: jax.Array, cell: float, per_cell: int, table: int) -> jax.Array:
     """Candidate neighbours within ``cell`` of every particle: int32 [N, 27 * per_cell].
 
@@ -136,34 +151,51 @@ def hash_neighbors(x: jax.Array, cell: float, per_cell: int, table: int) -> jax.
     return cand.reshape(n, -1)
 
 
-def self_collide(x, w, cand, exclude, dist: float) -> jax.Array:
-    """Pushes apart candidate pairs closer than ``dist`` (Jacobi, gather only).
-
-    Each particle moves by its own share ``w_i / (w_i + w_j)`` of every overlap; its
-    partner does the same from its own candidate list, so no scatter is needed.
-    ``exclude(i, j)`` masks pairs that are close at rest (grid neighbours).
-    """
+def prune_candidates(x, cand, exclude, radius: float, keep: int) -> jax.Array:
+    """The ``keep`` nearest candidates closer than ``radius`` that ``exclude`` allows:
+    int32 [N, keep] (-1 for none). Run once per substep, so the collision projection
+    inside every solver iteration reads ``keep`` partners instead of ``27 * per_cell``."""
     i = jnp.arange(x.shape[0])[:, None]
     j = jnp.maximum(cand, 0)
+    d = x[:, None, :] - x[j]
+    r2 = jnp.sum(d * d, -1)
+    ok = (cand >= 0) & (j != i) & ~exclude(i, j) & (r2 < radius * radius)
+    score, idx = jax.lax.top_k(jnp.where(ok, -r2, -jnp.inf), keep)
+    return jnp.where(jnp.isfinite(score), jnp.take_along_axis(cand, idx, 1), -1)
+
+
+def self_collide(x, w, partners, dist: float) -> tuple[jax.Array, jax.Array]:
+    """Pushes apart partner pairs closer than ``dist`` (Jacobi, gather only).
+
+    Each particle moves by its own share ``w_i / (w_i + w_j)`` of every overlap; its
+    partner does the same from its own list, so no scatter is needed. Returns the new
+    positions and the number of touching partners per particle (for friction).
+    """
+    j = jnp.maximum(partners, 0)
     d = x[:, None, :] - x[j]  # [N, M, 3]
     r = jnp.sqrt(jnp.sum(d * d, -1) + 1e-12)
-    valid = (cand >= 0) & (j != i) & ~exclude(i, j) & (r < dist)
+    valid = (partners >= 0) & (r < dist)
     wi, wj = w[:, None], w[j]
     share = jnp.where(valid, wi / jnp.maximum(wi + wj, 1e-9) * (dist - r) / r, 0.0)
-    push = jnp.sum(share[..., None] * d, 1)
-    return x + push / jnp.maximum(jnp.sum(valid, 1, keepdims=True), 1)
+    count = jnp.sum(valid, 1)
+    push = jnp.sum(share[..., None] * d, 1) / jnp.maximum(count, 1)[:, None]
+    return x + push, count
 
 
-def table_friction(x: jax.Array, v: jax.Array, floor: float, friction: float) -> jax.Array:
-    """Velocities with friction applied to particles resting on the table.
+def table_friction(x: jax.Array, v: jax.Array, floor: float, friction: float,
+                   resting: jax.Array | None = None) -> jax.Array:
+    """Velocities with friction applied to particles resting on the table (or on
+    other cloth: ``resting`` [N] bool, e.g. those that touched a partner last substep).
 
-    A particle at most a hair above ``floor`` keeps ``1 - friction`` of its tangential
-    velocity. It acts on the velocity *before* prediction (Mueller 2007, sec. 3.5:
+    A resting particle keeps ``1 - friction`` of its horizontal velocity. It acts on the velocity *before* prediction (Mueller 2007, sec. 3.5:
     velocity damping/friction in the velocity update), so it slows inertial sliding but
     never undoes the constraint projections of the same substep -- which a friction
     applied to the projected positions would, freezing stretch into cloth on a table.
     """
-    touch = (x[:, 2] <= floor + 1e-4)[:, None]
+    touch = x[:, 2] <= floor + 1e-4
+    if resting is not None:
+        touch = touch | resting
+    touch = touch[:, None]
     keep = jnp.array([1.0 - friction, 1.0 - friction, 1.0])
     return jnp.where(touch, v * keep, v)
 
@@ -214,7 +246,10 @@ def fluid_density_solve(p: jax.Array, prm: FluidParams, collide) -> jax.Array:
         r2 = jnp.sum(d * d, -1)
         r = jnp.sqrt(r2 + 1e-12)
         rho = jnp.sum(poly6(r2, h), 1)
-        c = rho / prm.rest_density - 1.0
+        # unilateral (C >= 0): only compression is corrected. Free-surface particles have
+        # too few neighbours, and pulling them in (C < 0) makes small bodies of fluid
+        # clump and blow up; cohesion is left to the artificial pressure term.
+        c = jnp.maximum(rho / prm.rest_density - 1.0, 0.0)
         grad = spiky_grad(d, r, h) / prm.rest_density  # d W_ij / d p_i, scaled
         g_i = jnp.sum(grad, 1)
         denom = jnp.sum(g_i * g_i, -1) + jnp.sum(jnp.sum(grad * grad, -1), 1)

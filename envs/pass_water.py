@@ -15,7 +15,9 @@ particle spacing (fluid radius 0.03 x rest distance 0.5 = 1.5 cm).
 * success: within ``SUCCESS_DISTANCE`` of the target with at most ``SUCCESS_SPILL``
   of the particles outside the glass (stricter than the authors' ``reward > -0.36``,
   which a glass 0.3 m short of the target passed).
-* randomisation: glass inner size (12.5-14 cm), height (13-16 cm), start x (+-5 cm).
+* randomisation: glass inner size (12.8-13.8 cm for the default block), height (the
+  water's rest level plus 1.5-3.5 cm, as SoftGym's glasses: a sharp start spills),
+  start x (+-5 cm).
 
 The glass walls are position projections in the glass frame (``_collide``): water
 that was inside the glass (or in the column above its opening) is kept inside its
@@ -41,6 +43,7 @@ WALL = 0.008  # glass wall thickness
 MAX_SPEED = 0.5  # m/s of glass motion at |action| = 1
 X_RANGE = (-0.25, 0.9)  # the glass stays on this stretch of the table
 SPILL_PENALTY = 10.0  # the authors' water_penalty_coef
+RIM = (0.015, 0.035)  # m of glass above the water's rest level
 SUCCESS_DISTANCE = 0.05
 SUCCESS_SPILL = 0.05
 WATER = (0.20, 0.45, 0.95)
@@ -94,7 +97,7 @@ class PassWater(ParticleTask):
         h = 2.0 * SPACING
         self.fluid = pbd.FluidParams(
             h=h, rest_density=pbd.rest_density_of_lattice(SPACING, h), eps=0.0,
-            s_corr_k=0.001, s_corr_dq=0.3, viscosity=0.05, iterations=int(iterations),
+            s_corr_k=0.0, s_corr_dq=0.3, viscosity=0.05, iterations=int(iterations),
         )
         # relaxation (Macklin eq. 11) relative to the constraint gradient of the lattice
         self.fluid = self.fluid._replace(eps=0.05 * _lattice_gradient_norm(SPACING, h, self.fluid.rest_density))
@@ -114,10 +117,13 @@ class PassWater(ParticleTask):
         lo = np.array([nx, ny]) * SPACING / 2 + 0.004  # snug fit of the block
         if self.randomize:
             half = jnp.asarray(lo) + jax.random.uniform(k_size, (2,), minval=0.0, maxval=0.01)
-            height = jax.random.uniform(k_h, (), minval=0.13, maxval=0.16)
+            rim = jax.random.uniform(k_h, (), minval=RIM[0], maxval=RIM[1])
             x0 = jax.random.uniform(k_x, (), minval=-0.05, maxval=0.05)
         else:
-            half, height, x0 = jnp.asarray(lo) + 0.005, jnp.asarray(0.145), jnp.asarray(0.0)
+            half, rim, x0 = jnp.asarray(lo) + 0.005, jnp.asarray(sum(RIM) / 2), jnp.asarray(0.0)
+        # as SoftGym's glasses, only a little taller than the water they hold
+        level = self.n_particles * SPACING**3 / (4 * half[0] * half[1])
+        height = WALL + level + rim
         g = np.stack(np.meshgrid(*[np.arange(d) for d in self.dims], indexing="ij"), -1).reshape(-1, 3)
         block = (g - (np.array(self.dims) - 1) / 2 * np.array([1, 1, 0])) * SPACING
         x = jnp.asarray(block, jnp.float32) + jnp.stack([x0, 0.0, WALL + SPACING / 2])

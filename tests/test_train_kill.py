@@ -41,8 +41,10 @@ LAUNCH = (
 )
 
 
-def _cli(args, env):
-    return subprocess.Popen([sys.executable, "-c", LAUNCH, *args], env=env,
+def _cli(args, env, cwd):
+    # `python -c` puts the working directory on sys.path: run outside the source tree
+    # so the child imports the installed package, as the parent does.
+    return subprocess.Popen([sys.executable, "-c", LAUNCH, *args], env=env, cwd=cwd,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
@@ -52,7 +54,7 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
     run_dir = tmp_path / "killed"
     proc = _cli(["train", "probe-point", "--steps", str(STEPS), "--out", str(run_dir),
-                 *OVERRIDES], env)
+                 *OVERRIDES], env, tmp_path)
     ckpt = Checkpointer(run_dir / "checkpoints")
     deadline = time.time() + 600
     while time.time() < deadline and proc.poll() is None:
@@ -65,7 +67,7 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     killed_at = ckpt.latest_step()
     assert killed_at is not None and killed_at < STEPS
 
-    resumed = _cli(["train", "--resume", str(run_dir)], env)
+    resumed = _cli(["train", "--resume", str(run_dir)], env, tmp_path)
     out = resumed.communicate(timeout=600)[0].decode()
     assert resumed.returncode == 0, out[-2000:]
 

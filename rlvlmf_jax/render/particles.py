@@ -4,8 +4,8 @@ The scene renderer (``renderer.py``) casts one ray per pixel against a few dozen
 Doing the same against every particle costs pixels x particles tests (64^2 x 1600 =
 6.5M for one cloth frame), so particles are *splatted* instead: each particle is
 projected into the image and writes only the ``K x K`` pixels of its footprint, with
-an exact ray-sphere test at each of them (so depth and silhouette are exact, not a
-flat disc). Visibility is a z-buffer built with one ``scatter-min`` of the depths;
+an exact ray test at each of them: a sphere for droplets, an oriented disc (a surfel
+in the surface's tangent plane) for cloth, so depth and silhouette are exact. Visibility is a z-buffer built with one ``scatter-min`` of the depths;
 a second scatter (``max`` of the particle id among the writes that equal the minimum)
 names the winner of every pixel, and only winners are shaded. The cost is
 ``N * K^2`` writes per frame: K = 3 at 64x64 (1600 cloth particles: 14k writes),
@@ -16,8 +16,8 @@ Lambert and Blinn-Phong terms), so particles and geoms match. Two normal modes:
 
 * ``surface_normals=None``: each particle is a sphere (water droplets) -- the normal is
   the sphere's at the hit point;
-* ``surface_normals`` given: the particles sample a surface (cloth) -- the spheres only
-  decide coverage and depth, the shading normal is the surface's at that particle,
+* ``surface_normals`` given: the particles sample a surface (cloth) -- each is a disc
+  of ``radius`` facing its normal; the shading normal is the surface's at that particle,
   turned towards the camera, and ``back_color`` colours the side facing away from the
   surface normal (so a folded cloth shows its other side).
 
@@ -94,11 +94,22 @@ def splat(
     if visible is not None:
         inside &= visible[:, None]
     v = dirs[jnp.clip(pi, 0, h - 1), jnp.clip(pj, 0, w - 1)]  # [N, K^2, 3] world rays
-    # ray-sphere, unit v: |t v - rel|^2 = r^2  ->  t = b - sqrt(b^2 - |rel|^2 + r^2)
-    b = jnp.sum(v * rel[:, None, :], -1)
-    disc = b * b - jnp.sum(rel * rel, -1)[:, None] + (rad * rad)[:, None]
-    hit = inside & (disc >= 0.0)
-    dist = jnp.where(hit, b - jnp.sqrt(jnp.maximum(disc, 0.0)), jnp.inf).ravel()
+    b = jnp.sum(v * rel[:, None, :], -1)  # distance along the ray to the centre's foot
+    if surface_normals is None:
+        # ray-sphere, unit v: |t v - rel|^2 = r^2  ->  t = b - sqrt(b^2 - |rel|^2 + r^2)
+        disc = b * b - jnp.sum(rel * rel, -1)[:, None] + (rad * rad)[:, None]
+        hit = inside & (disc >= 0.0)
+        t_hit = b - jnp.sqrt(jnp.maximum(disc, 0.0))
+    else:
+        # ray-disc (a surfel in the surface's tangent plane): thin, so two layers of
+        # cloth a little apart never poke through each other as spheres would
+        nrm = surface_normals[:, None, :]
+        vn = jnp.sum(v * nrm, -1)
+        grazing = jnp.abs(vn) < 0.2  # seen edge-on: fall back to the centre's depth
+        t_hit = jnp.where(grazing, b, jnp.sum(rel[:, None, :] * nrm, -1) / jnp.where(grazing, 1.0, vn))
+        off = t_hit[..., None] * v - rel[:, None, :]
+        hit = inside & (jnp.sum(off * off, -1) <= (rad * rad)[:, None]) & (t_hit > 0)
+    dist = jnp.where(hit, t_hit, jnp.inf).ravel()
 
     flat = jnp.where(hit, pi * w + pj, h * w).ravel()  # h * w = "nowhere" (dropped)
     zbuf = jnp.full((h * w,), jnp.inf).at[flat].min(dist, mode="drop")
