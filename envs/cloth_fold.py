@@ -85,9 +85,10 @@ class ClothFold(ParticleTask):
         "partners across the diagonal / its flat-cloth value >= 0.9"
     )
 
-    def __init__(self, n: int = 40, size: float = 0.39, stiffness=(1.0, 0.9, 0.3), iterations: int = 8,
-                 friction: float = 0.6, lift: float = 0.08, substeps: int = 160, dt: float = 0.01,
-                 self_collision: bool = True, randomize: bool = True):
+    def __init__(self, n: int = 40, size: float = 0.39, stiffness=(1.0, 0.9, 0.3),
+                 iterations: int = 8, friction: float = 0.6, lift: float = 0.08,
+                 substeps: int = 160, dt: float = 0.01, self_collision: bool = True,
+                 randomize: bool = True):
         """``n`` particles a side over ``size`` m; ``stiffness`` (stretch, shear, bend) in
         [0, 1]; ``iterations`` constraint sweeps a substep; ``friction`` with the table;
         ``lift`` m is the carrying height; ``substeps`` of ``dt`` s make one action."""
@@ -95,8 +96,9 @@ class ClothFold(ParticleTask):
         super().__init__(xml, n_substeps=1)
         self.n, self.size = int(n), float(size)
         self.spacing = self.size / (self.n - 1)
-        # collision distance between layers (and twice the height above the table): at
-        # 0.8 spacing a particle cannot slip through the gap between four others
+        # collision distance between layers (and twice the height above the table). A
+        # particle sitting in the hole between four others is 0.71 spacing from each;
+        # at 0.8 spacing the folded layer still sank through, at 1.0 it holds.
         self.thickness = 1.0 * self.spacing
         self.iterations, self.friction = int(iterations), float(friction)
         self.lift, self.substeps, self.sub_dt = float(lift), int(substeps), float(dt)
@@ -109,10 +111,11 @@ class ClothFold(ParticleTask):
         self._mirror = ((self.n - 1 - c) * self.n + (self.n - 1 - r))[moved]
         rest = self._rest_grid()
         self._tether_rest = np.linalg.norm(rest - rest[0], axis=-1).astype(np.float32)
-        self._flat_dist = float(np.mean(np.linalg.norm(rest[self._half, :2] - rest[self._mirror, :2], axis=-1)))
+        flat = rest[self._half, :2] - rest[self._mirror, :2]
+        self._flat_dist = float(np.mean(np.linalg.norm(flat, axis=-1)))
         sub = np.round(np.linspace(0, self.n - 1, 8)).astype(int)
         self._obs_idx = (sub[:, None] * self.n + sub[None, :]).ravel()
-        self._corner, self._far_corner = 0, self.n * self.n - 1
+        self._corner = 0  # the held corner, grid (0, 0)
 
     @property
     def action_size(self) -> int:
@@ -141,7 +144,7 @@ class ClothFold(ParticleTask):
         return ClothPhysics(x=x, v=jnp.zeros_like(x), picker=x[self._corner],
                             contact=jnp.zeros(x.shape[0], jnp.int32))
 
-    def _picker_path(self, i: jax.Array, start: jax.Array, place: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def _picker_path(self, i: jax.Array, start: jax.Array, place: jax.Array):
         """Picker position and whether it still holds the corner at substep ``i``:
         lift (15% of the substeps), carry (50%), lower (10%), then release and settle."""
         t = i.astype(jnp.float32) / self.substeps
@@ -208,13 +211,13 @@ class ClothFold(ParticleTask):
         d = x[self._half, :2] - x[self._mirror, :2]
         return jnp.mean(jnp.sqrt(jnp.sum(d * d, -1) + 1e-12))
 
-    def _progress_p(self, phys: ClothPhysics) -> jax.Array:
+    def _progress(self, phys: ClothPhysics) -> jax.Array:
         return 1.0 - self.fold_distance(phys.x) / self._flat_dist
 
-    def _success_p(self, phys: ClothPhysics) -> jax.Array:
-        return self._progress_p(phys) >= SUCCESS_PROGRESS
+    def _success_now(self, phys: ClothPhysics) -> jax.Array:
+        return self._progress(phys) >= SUCCESS_PROGRESS
 
-    def _observe_p(self, phys: ClothPhysics) -> jax.Array:
+    def _observe(self, phys: ClothPhysics) -> jax.Array:
         return jnp.concatenate([phys.picker, phys.x[self._obs_idx].reshape(-1)])
 
     # ---------------------------------------------------------------- images
@@ -222,10 +225,15 @@ class ClothFold(ParticleTask):
         ph = state.pipeline_state
         return ClothFrame(x=ph.x, picker=ph.picker)
 
+    def frame_data(self, frame: ClothFrame) -> ClothPhysics:
+        return ClothPhysics(x=frame.x, v=jnp.zeros_like(frame.x), picker=frame.picker,
+                            contact=jnp.zeros(frame.x.shape[0], jnp.int32))
+
     def _draw(self, renderer, frame: ClothFrame) -> jax.Array:
         data = self.scene_data(frame.picker[None])
         scene = renderer.render(data)
         fovy = float(self.mj_model.cam_fovy[renderer.camera_id])
+        # surfels of 0.85 spacing cover the sheet up to 20% stretch (0.71 when unstretched)
         k = splat.footprint(renderer, fovy, 0.85 * self.spacing, min_distance=0.6)
         grid = frame.x.reshape(self.n, self.n, 3)
         normals = -splat.grid_normals(grid).reshape(-1, 3)  # +z for the flat cloth

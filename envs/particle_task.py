@@ -27,15 +27,21 @@ from rlvlmf_jax.envs.base import Task
 
 
 class ParticleTask(Task):
-    """Subclasses implement ``_init_physics``, ``_advance``, ``_observe_p``, ``_reward_p``,
-    ``_progress_p``, ``_success_p``, ``frame_state``, ``_scene_data`` and ``_draw``."""
+    """Subclasses implement ``_init_physics``, ``_advance``, ``_observe``, ``_progress``,
+    ``_success_now`` (and may override ``_reward``) on their physics pytree, plus
+    ``frame_state``, ``frame_data`` and ``_draw``.
+
+    The ground-truth hooks keep the base class's names and take the physics pytree
+    where MJX tasks take ``mjx.Data``, so code that calls them on
+    ``state.pipeline_state`` (or on ``frame_data(frame)``) works for both kinds.
+    """
 
     frame_leaf_ndim: int = 2  # rank of a frame's first leaf (particles [N, 3]) unbatched
 
     @property
     def observation_size(self) -> int:
         phys = jax.eval_shape(self._init_physics, jax.random.PRNGKey(0))
-        return int(jax.eval_shape(self._observe_p, phys).shape[-1])
+        return int(jax.eval_shape(self._observe, phys).shape[-1])
 
     @property
     def backend(self) -> str:
@@ -47,10 +53,10 @@ class ParticleTask(Task):
         info = {
             "steps": zero,
             "truncation": zero,
-            "progress": self._progress_p(phys),
-            "success": self._success_p(phys).astype(jnp.float32),
+            "progress": self._progress(phys),
+            "success": self._success_now(phys).astype(jnp.float32),
         }
-        return State(phys, self._observe_p(phys), zero, zero, {}, info)
+        return State(phys, self._observe(phys), zero, zero, {}, info)
 
     def step(self, state: State, action: jax.Array) -> State:
         action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
@@ -61,13 +67,13 @@ class ParticleTask(Task):
             **state.info,
             "steps": steps,
             "truncation": truncated.astype(jnp.float32),
-            "progress": self._progress_p(phys),
-            "success": self._success_p(phys).astype(jnp.float32),
+            "progress": self._progress(phys),
+            "success": self._success_now(phys).astype(jnp.float32),
         }
         return state.replace(
             pipeline_state=phys,
-            obs=self._observe_p(phys),
-            reward=self._reward_p(phys),
+            obs=self._observe(phys),
+            reward=self._reward(phys, action),
             done=truncated.astype(jnp.float32),
             info=info,
         )
@@ -85,6 +91,11 @@ class ParticleTask(Task):
         renderer = self.renderer(size, show_hidden=show_hidden, shadows=shadows)
         return _render_particle_frames(self, renderer, frames)
 
+    def frame_data(self, frame: Any) -> Any:
+        """A physics pytree rebuilt from a frame (velocities zero): what the ground-truth
+        hooks need to score a stored frame, as ``Task.frame_data`` is for MJX tasks."""
+        raise NotImplementedError
+
     def _draw(self, renderer, frame) -> jax.Array:
         """uint8 [H, W, 3] of one frame."""
         raise NotImplementedError
@@ -96,16 +107,18 @@ class ParticleTask(Task):
     def _advance(self, phys: Any, action: jax.Array) -> Any:
         raise NotImplementedError
 
-    def _observe_p(self, phys: Any) -> jax.Array:
+    def _observe(self, phys: Any) -> jax.Array:
         raise NotImplementedError
 
-    def _reward_p(self, phys: Any) -> jax.Array:
-        return self._progress_p(phys)
+    def _reward(self, phys: Any, action: jax.Array) -> jax.Array:
+        """GT task reward: the progress by default."""
+        del action
+        return self._progress(phys)
 
-    def _progress_p(self, phys: Any) -> jax.Array:
+    def _progress(self, phys: Any) -> jax.Array:
         raise NotImplementedError
 
-    def _success_p(self, phys: Any) -> jax.Array:
+    def _success_now(self, phys: Any) -> jax.Array:
         raise NotImplementedError
 
 

@@ -7,21 +7,22 @@ scene kept only for the rigid parts and the picture.
 * Cloth: position-based dynamics (Mueller et al. 2007, "Position Based Dynamics") on a
   grid of particles joined by distance constraints -- stretch (grid neighbours), shear
   (diagonals) and bending (particles two apart) -- the spring layout of FleX's cloth,
-  which SoftGym used. Constraints are solved Gauss-Seidel, one *colour* at a time: the
-  edges of one colour share no particle, so each colour is one gather, one vectorised
-  projection and one scatter (`edge_colors` builds the colouring once, in numpy).
+  which SoftGym used. Constraints are solved Gauss-Seidel one *colour* at a time: the
+  edges of one colour share no particle, and on a grid a colour is a pair of strided
+  slices, so a pass is dense elementwise work (no gather, no scatter; `grid_passes`).
   Stiffness is corrected for the iteration count, ``k' = 1 - (1 - k)^(1/iters)``
-  (Mueller 2007, sec. 3.3), so a cloth behaves the same for any ``iterations``.
-  Long-range tethers to a pinned particle (Kim et al. 2012) keep a large cloth
-  from stretching when it hangs from one point. Self-collision uses a spatial hash
-  rebuilt once per substep (`hash_neighbors`);
-  the table is a half-space with friction on resting particles' velocity.
+  (Mueller 2007, sec. 3.3). Long-range tethers to a pinned particle (Kim et al. 2012)
+  keep a large cloth from stretching while it hangs from one point. Self-collision:
+  a spatial hash once per substep (`hash_neighbors`), pruned to the few nearest
+  partners (`prune_candidates`), projected in every solver iteration (`self_collide`).
+  The table is a half-space; friction damps resting particles' velocity.
 * Fluid: position-based fluids (Macklin & Mueller 2013, "Position Based Fluids"):
-  a density constraint per particle with the poly6 / spiky kernels (unilateral:
-  only compression is corrected), the relaxation ``eps`` of eq. 11, the artificial
-  pressure ``s_corr`` of eq. 13 and XSPH viscosity. A glass of a few hundred particles is small, so neighbours are
-  all pairs (an [N, N] block per environment, which a GPU eats whole); the
-  container's walls are boxes handled as position projections in the glass frame.
+  a density constraint per particle with the poly6 / spiky kernels (unilateral: only
+  compression is corrected), the relaxation ``eps`` of eq. 11, the artificial
+  pressure ``s_corr`` of eq. 13 (off by default) and XSPH viscosity. A glass of a few
+  hundred particles is small, so neighbours are all pairs (an [N, N] block per
+  environment, which a GPU takes whole); the container's walls are position
+  projections written by the task.
 
 Everything is pure ``jax.numpy`` on fixed shapes: jit, vmap and scan apply.
 """
@@ -187,10 +188,11 @@ def table_friction(x: jax.Array, v: jax.Array, floor: float, friction: float,
     """Velocities with friction applied to particles resting on the table (or on
     other cloth: ``resting`` [N] bool, e.g. those that touched a partner last substep).
 
-    A resting particle keeps ``1 - friction`` of its horizontal velocity. It acts on the velocity *before* prediction (Mueller 2007, sec. 3.5:
-    velocity damping/friction in the velocity update), so it slows inertial sliding but
-    never undoes the constraint projections of the same substep -- which a friction
-    applied to the projected positions would, freezing stretch into cloth on a table.
+    A resting particle keeps ``1 - friction`` of its horizontal velocity. It acts on the
+    velocity *before* prediction (Mueller 2007, sec. 3.5: damping in the velocity
+    update), so it slows inertial sliding but never undoes the constraint projections
+    of the same substep -- which friction on the projected positions would, freezing
+    stretch into a cloth lying on a table.
     """
     touch = x[:, 2] <= floor + 1e-4
     if resting is not None:

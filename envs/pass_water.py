@@ -47,6 +47,7 @@ RIM = (0.015, 0.035)  # m of glass above the water's rest level
 SUCCESS_DISTANCE = 0.05
 SUCCESS_SPILL = 0.05
 WATER = (0.20, 0.45, 0.95)
+DROPLET = 0.6 * SPACING  # drawn radius: a little over half the spacing, so water looks whole
 GLASS = (0.85, 0.92, 0.97)
 GLASS_ALPHA = 0.22
 
@@ -90,17 +91,22 @@ class PassWater(ParticleTask):
         solve per substep; ``randomize`` the glass size and start at reset."""
         xml = resources.files("rlvlmf_jax.envs").joinpath("assets/pass_water.xml").read_text()
         super().__init__(xml, n_substeps=1)
-        self.dims, self.substeps, self.sub_dt = tuple(int(d) for d in dims), int(substeps), float(dt)
+        self.dims = tuple(int(d) for d in dims)
+        self.substeps, self.sub_dt = int(substeps), float(dt)
         self.randomize = bool(randomize)
         self.n_particles = int(np.prod(self.dims))
         self.target = float(self.mj_model.geom("target").pos[0])
-        h = 2.0 * SPACING
+        h = 2.0 * SPACING  # kernel radius: about 30 neighbours inside the fluid
+        # s_corr off: the density constraint is unilateral, so the tensile instability
+        # (clumping under negative pressure) that Macklin's artificial pressure fights
+        # does not arise
         self.fluid = pbd.FluidParams(
             h=h, rest_density=pbd.rest_density_of_lattice(SPACING, h), eps=0.0,
             s_corr_k=0.0, s_corr_dq=0.3, viscosity=0.05, iterations=int(iterations),
         )
         # relaxation (Macklin eq. 11) relative to the constraint gradient of the lattice
-        self.fluid = self.fluid._replace(eps=0.05 * _lattice_gradient_norm(SPACING, h, self.fluid.rest_density))
+        scale = _lattice_gradient_norm(SPACING, h, self.fluid.rest_density)
+        self.fluid = self.fluid._replace(eps=0.05 * scale)
 
     @property
     def action_size(self) -> int:
@@ -185,14 +191,14 @@ class PassWater(ParticleTask):
     def spilled(self, ph: WaterPhysics) -> jax.Array:
         return 1.0 - jnp.mean(self.in_glass(ph).astype(jnp.float32))
 
-    def _progress_p(self, ph: WaterPhysics) -> jax.Array:
+    def _progress(self, ph: WaterPhysics) -> jax.Array:
         return -jnp.abs(ph.glass[0] - self.target) - SPILL_PENALTY * self.spilled(ph)
 
-    def _success_p(self, ph: WaterPhysics) -> jax.Array:
+    def _success_now(self, ph: WaterPhysics) -> jax.Array:
         close = jnp.abs(ph.glass[0] - self.target) <= SUCCESS_DISTANCE
         return close & (self.spilled(ph) <= SUCCESS_SPILL)
 
-    def _observe_p(self, ph: WaterPhysics) -> jax.Array:
+    def _observe(self, ph: WaterPhysics) -> jax.Array:
         inside = self.in_glass(ph)
         level = jnp.max(jnp.where(inside, ph.x[:, 2], WALL)) - WALL
         frac_in = jnp.mean(inside.astype(jnp.float32))
@@ -203,6 +209,10 @@ class PassWater(ParticleTask):
     def frame_state(self, state) -> WaterFrame:
         ph = state.pipeline_state
         return WaterFrame(x=ph.x, glass=ph.glass)
+
+    def frame_data(self, frame: WaterFrame) -> WaterPhysics:
+        return WaterPhysics(x=frame.x, v=jnp.zeros_like(frame.x), glass=frame.glass,
+                            glass_v=jnp.zeros(()))
 
     def glass_boxes(self, glass: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Centres and half-extents [5, 3] of the floor and the four walls."""
@@ -225,8 +235,8 @@ class PassWater(ParticleTask):
         data = self.scene_data(jnp.zeros((0, 3)))
         scene = renderer.render(data)
         fovy = float(self.mj_model.cam_fovy[renderer.camera_id])
-        k = splat.footprint(renderer, fovy, SPACING / 2, min_distance=0.8)
-        layer = splat.splat(renderer, fovy, data, frame.x, SPACING * 0.6, WATER, k)
+        k = splat.footprint(renderer, fovy, DROPLET, min_distance=0.8)  # camera >= 0.9 m away
+        layer = splat.splat(renderer, fovy, data, frame.x, DROPLET, WATER, k)
         rgb = splat.composite(scene.rgb, scene.depth, layer)
         depth = jnp.minimum(scene.depth, layer.depth)
         origin, dirs = renderer.rays(data)

@@ -1,4 +1,4 @@
-"""Straighten Rope (SoftGym's RopeFlatten, as RL-VLM-F ran it) in MJX.
+"""Straighten Rope (SoftGym's RopeFlattenEasy, as RL-VLM-F ran it) in MJX.
 
 SoftGym simulates the rope as FleX particles; MJX has no flex, so the rope here is a
 chain of ``n_links`` capsules joined by ball joints with a little bending stiffness and
@@ -17,7 +17,9 @@ orientation and stiffen the ends.
 * success: progress >= 0.95 at the step in question (the last step for an episode).
 
 Only rope-table contacts exist (the links never test each other), so MJX's contact
-count is 2 per link and one step stays cheap.
+count is 2 per link and one step stays cheap. The kinematic tree is rooted at the
+middle link (see ``rope_xml``), and the solver is Newton (4 iterations): with CG at 8
+iterations a random policy could press links 3 cm into the table.
 """
 
 from __future__ import annotations
@@ -79,7 +81,8 @@ def rope_xml(n_links: int, length: float, radius: float, stiffness: float, dampi
 
     fwd = f'<site name="p{n_links}" pos="{seg:.6f} 0 0" size="0.003"/>'
     for i in reversed(range(mid + 1, n_links)):
-        fwd = f'<body name="link{i}" pos="{seg:.6f} 0 0">{joint}{geom(0, seg)}<site name="p{i}" size="0.003"/>{fwd}</body>'
+        site = f'<site name="p{i}" size="0.003"/>'
+        fwd = f'<body name="link{i}" pos="{seg:.6f} 0 0">{joint}{geom(0, seg)}{site}{fwd}</body>'
     back = ""
     for i in range(mid):  # built from the far end (link 0) inwards
         pos = "0 0 0" if i == mid - 1 else f"{-seg:.6f} 0 0"
@@ -116,7 +119,7 @@ class RopeStraighten(Task):
         """``n_links`` capsules make a rope ``length`` m long and ``radius`` m thick; the
         ball joints have ``stiffness`` (N m / rad) towards straight and ``damping``.
         At reset every joint bends by a curl drawn from ``curl`` (rad, either sense) plus
-        uniform noise of half-width ``bend_noise``: an arc whose ends are 0.3-0.8 of the
+        uniform noise of half-width ``bend_noise``: an arc whose ends are 0.05-0.85 of the
         rope length apart, so no episode starts solved."""
         super().__init__(rope_xml(n_links, length, radius, stiffness, damping), n_substeps=5)
         self.n_links, self.length, self.radius = int(n_links), float(length), float(radius)

@@ -16,9 +16,9 @@
     <geom contype="0" conaffinity="0"/>
   </default>
   <worldbody>
-    <geom name="table" type="plane" size="1.2 0.8 0.05" material="table"/>
+    <geom name="table" type="plane" size="4 4 0.05" material="table"/>
     <geom name="target" type="cylinder" pos="0.6 0 0.001" size="0.05 0.001" material="target"/>
-    <camera name="side" pos="0.3 -1.15 0.6" xyaxes="1 0 0 0 0.414 0.91" fovy="45"/>
+    <camera name="side" pos="0.3 -0.91 0.6" xyaxes="1 0 0 0 0.523 0.852" fovy="50"/>
     <!-- MJX's kinematics refuses a model with no degree of freedom: one idle slider. -->
     <body name="anchor">
       <joint name="anchor" type="slide" axis="1 0 0"/>

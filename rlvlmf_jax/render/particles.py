@@ -4,12 +4,14 @@ The scene renderer (``renderer.py``) casts one ray per pixel against a few dozen
 Doing the same against every particle costs pixels x particles tests (64^2 x 1600 =
 6.5M for one cloth frame), so particles are *splatted* instead: each particle is
 projected into the image and writes only the ``K x K`` pixels of its footprint, with
-an exact ray test at each of them: a sphere for droplets, an oriented disc (a surfel
-in the surface's tangent plane) for cloth, so depth and silhouette are exact. Visibility is a z-buffer built with one ``scatter-min`` of the depths;
-a second scatter (``max`` of the particle id among the writes that equal the minimum)
-names the winner of every pixel, and only winners are shaded. The cost is
-``N * K^2`` writes per frame: K = 3 at 64x64 (1600 cloth particles: 14k writes),
-which is independent of the image area, against ``N * H * W`` for brute force.
+an exact ray test at each of them -- a sphere for droplets, an oriented disc (a surfel
+in the surface's tangent plane) for cloth -- so depth and silhouette are exact.
+Visibility is a z-buffer built with one ``scatter-min`` of the depths; a second
+scatter (``max`` of the particle id among the writes that equal the minimum) names
+the winner of every pixel, and only winners are shaded. The cost is ``N * K^2``
+writes per frame, independent of the image area, against ``N * H * W`` ray tests for
+brute force: the cloth (1600 particles, surfels of 0.85 spacing) has K = 5 at 64 px
+(40k writes) and K = 9 at 224 px (130k); the water (384 droplets) K = 3 and 7.
 
 Shading is the scene renderer's (``shading.shade``: the same light, ambient,
 Lambert and Blinn-Phong terms), so particles and geoms match. Two normal modes:
@@ -106,7 +108,8 @@ def splat(
         nrm = surface_normals[:, None, :]
         vn = jnp.sum(v * nrm, -1)
         grazing = jnp.abs(vn) < 0.2  # seen edge-on: fall back to the centre's depth
-        t_hit = jnp.where(grazing, b, jnp.sum(rel[:, None, :] * nrm, -1) / jnp.where(grazing, 1.0, vn))
+        t_plane = jnp.sum(rel[:, None, :] * nrm, -1) / jnp.where(grazing, 1.0, vn)
+        t_hit = jnp.where(grazing, b, t_plane)
         off = t_hit[..., None] * v - rel[:, None, :]
         hit = inside & (jnp.sum(off * off, -1) <= (rad * rad)[:, None]) & (t_hit > 0)
     dist = jnp.where(hit, t_hit, jnp.inf).ravel()
@@ -132,9 +135,8 @@ def splat(
             base = jnp.where(facing, base, jnp.asarray(back_color, jnp.float32))
     light = jnp.asarray(shading.unit(cfg.light_dir))
     rgb = jax.vmap(  # shade() works on one [3] colour (its dot products index axis 0)
-        lambda c, nn, vv: shading.shade(
-            c, nn, vv, light, jnp.float32(1.0), cfg.ambient, cfg.diffuse, cfg.specular, cfg.shininess
-        )
+        lambda c, nn, vv: shading.shade(c, nn, vv, light, jnp.float32(1.0), cfg.ambient,
+                                        cfg.diffuse, cfg.specular, cfg.shininess)
     )(base, normal, vec)
     rgb = jnp.where((owner >= 0)[:, None], rgb, 0.0)
     return Layer(rgb.reshape(h, w, 3), zbuf.reshape(h, w))
