@@ -178,3 +178,35 @@ class SimulatedVLM(BaseOracle):
         labels[unsure] = NO_PREFERENCE
         reasons = tuple(Reason.NO_PREFERENCE if u else Reason.OK for u in unsure)
         return LabelBatch(labels, reasons)
+
+
+class Delayed(BaseOracle):
+    """Another oracle made slow: each pair takes ``latency_s``, ``in_flight`` at a time.
+
+    A session of N pairs returns after ``ceil(N / in_flight) * latency_s`` seconds with
+    the inner oracle's labels: the timing of a remote VLM, without one (benchmarks of
+    the asynchronous pipeline; the paper's VLM took seconds a query).
+    """
+
+    def __init__(self, inner, latency_s: float, in_flight: int = 1):
+        super().__init__()
+        if latency_s < 0 or in_flight < 1:
+            raise ValueError("latency_s must be >= 0 and in_flight >= 1")
+        self.inner, self.latency_s, self.in_flight = inner, float(latency_s), int(in_flight)
+
+    def session_seconds(self, n_pairs: int) -> float:
+        return -(-n_pairs // self.in_flight) * self.latency_s
+
+    def label(self, pairs: PairBatch) -> LabelBatch:
+        import time
+
+        deadline = time.monotonic() + self.session_seconds(len(pairs))
+        out = self.inner.label(pairs)
+        time.sleep(max(0.0, deadline - time.monotonic()))
+        return out
+
+    def close(self) -> None:
+        try:
+            self.inner.close()
+        finally:
+            super().close()

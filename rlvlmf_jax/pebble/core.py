@@ -36,7 +36,7 @@ from flax import struct
 from rlvlmf_jax import reward as rwd
 from rlvlmf_jax.pebble import intrinsic, preferences, queries
 from rlvlmf_jax.sac import learner, replay
-from rlvlmf_jax.sac.training import SeedState, TrainState
+from rlvlmf_jax.sac.training import SeedState, TrainConfig, TrainState
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +94,16 @@ class PebbleConfig:
                 raise ValueError(f"pebble.{name} must be >= 1, got {getattr(self, name)}")
         if self.budget < 0 or self.unsup_steps < 0:
             raise ValueError("pebble.budget and pebble.unsup_steps must be >= 0")
+
+
+def check_schedule(train: TrainConfig, pebble: PebbleConfig) -> None:
+    """Sessions and the end of pre-training must fall on chunk boundaries."""
+    for name, steps in (("pebble.session_every", pebble.session_every),
+                        ("train.learning_starts + pebble.unsup_steps",
+                         train.learning_starts + pebble.unsup_steps)):
+        if steps % train.chunk_steps:
+            raise ValueError(f"{name} ({steps}) must be a multiple of train.chunk_steps "
+                             f"({train.chunk_steps}): sessions happen between chunks")
 
 
 @struct.dataclass

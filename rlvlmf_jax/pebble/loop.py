@@ -12,6 +12,12 @@ Phases per seed (PEBBLE, the paper's Algorithm 1):
 
 Nothing here waits on the oracle unless ``synchronous`` is set (tests, reproducible
 runs): labels enter the first chunk boundary after they arrive.
+
+:meth:`RLVLMF.run` is the whole loop in one call; :meth:`RLVLMF.advance` is one chunk
+of it, for hosts that log, evaluate and checkpoint in between
+(:mod:`rlvlmf_jax.run.learned`). Every random key is derived from the run's key and
+the step count, so a run resumed from a checkpoint draws the same keys as one that was
+never stopped.
 """
 
 from __future__ import annotations
@@ -25,12 +31,30 @@ import numpy as np
 
 from rlvlmf_jax import reward as rwd
 from rlvlmf_jax.oracle.base import Oracle
-from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram
+from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram, check_schedule
 from rlvlmf_jax.pebble.labelling import LabelPipeline
 from rlvlmf_jax.sac.config import SACConfig
 from rlvlmf_jax.sac.training import Trainer, TrainConfig, TrainState
 
 ALIGNMENT_FRAMES = 256  # held-out replay frames for the reward-vs-progress correlation
+_LEARN, _QUERY, _RESET, _ALIGN = range(4)  # fold_in tags of the per-boundary keys
+
+
+@dataclasses.dataclass
+class LoopProgress:
+    """The host-side counters of a run (what a checkpoint keeps besides the state)."""
+
+    env_steps: int = 0
+    next_session: int = 0
+    critic_reset: bool = False
+    labels_sent: int = 0  # per seed, sessions in flight included
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LoopProgress:
+        return cls(**{f.name: data[f.name] for f in dataclasses.fields(cls)})
 
 
 @dataclasses.dataclass
@@ -47,12 +71,7 @@ class RLVLMF:
 
     def __init__(self, task: Any, sac: SACConfig, train: TrainConfig, pebble: PebbleConfig):
         pebble.validate()
-        for name, steps in (("pebble.session_every", pebble.session_every),
-                            ("train.learning_starts + pebble.unsup_steps",
-                             train.learning_starts + pebble.unsup_steps)):
-            if steps % train.chunk_steps:
-                raise ValueError(f"{name} ({steps}) must be a multiple of train.chunk_steps "
-                                 f"({train.chunk_steps}): sessions happen between chunks")
+        check_schedule(train, pebble)
         self.task, self.train_config, self.config = task, train, pebble
         self.program = PebbleProgram(task, pebble, train.buffer_capacity, train.num_envs)
         init = self.program.reward_init
@@ -68,6 +87,18 @@ class RLVLMF:
     def pretrain_end(self) -> int:
         return self.train_config.learning_starts + self.config.unsup_steps
 
+    # ------------------------------------------------------------------ pieces
+    def init(self, key: jax.Array, seeds: int) -> tuple[TrainState, LoopProgress]:
+        return self.pretrainer.init(key, seeds), LoopProgress(next_session=self.pretrain_end)
+
+    def pipeline(self, oracle: Oracle, synchronous: bool = False,
+                 progress: LoopProgress | None = None) -> LabelPipeline:
+        c = self.config
+        pipe = LabelPipeline(oracle, c.budget, c.queries_per_session, synchronous)
+        if progress is not None:
+            pipe.sent_per_seed = progress.labels_sent  # a resumed run's spent budget
+        return pipe
+
     def _alignment(self, state: TrainState, key: jax.Array):
         """Learned reward and GT progress of random stored frames, per seed."""
 
@@ -79,6 +110,55 @@ class RLVLMF:
         keys = jax.random.split(key, state.seeds.sac.step.shape[0])
         return jax.vmap(seed)(state.seeds, keys)
 
+    def absorb(self, state: TrainState, pipeline: LabelPipeline, key: jax.Array,
+               env_steps: int, wait: bool = False) -> tuple[TrainState, dict[str, Any]]:
+        """Learns from the sessions whose labels are back (all in flight with ``wait``):
+        store, fit, relabel the replay; then the reward-vs-GT rank correlation."""
+        metrics: dict[str, Any] = {}
+        boundary = jax.random.fold_in(key, env_steps)
+        for i, pairs in enumerate(pipeline.drain() if wait else pipeline.collect()):
+            k = jax.random.fold_in(jax.random.fold_in(boundary, _LEARN), i)
+            state, learned = self.learn(state, pairs, k)
+            metrics.update(jax.device_get(learned))
+        if metrics:
+            k = jax.random.fold_in(boundary, _ALIGN)
+            reward, progress = jax.device_get(self.alignment(state, k))
+            metrics["reward/spearman_gt"] = np.array(
+                [rwd.spearman(r, p) for r, p in zip(reward, progress)])
+        return state, metrics
+
+    def advance(self, state: TrainState, progress: LoopProgress, pipeline: LabelPipeline,
+                key: jax.Array, total_steps: int) -> tuple[TrainState, dict[str, Any]]:
+        """One chunk: absorb returned labels, train, then whatever this boundary holds
+        (intrinsic refresh, critic reset, a feedback session). Updates ``progress``."""
+        state, metrics = self.absorb(state, pipeline, key, progress.env_steps)
+        pretraining = progress.env_steps < self.pretrain_end
+        trainer = self.pretrainer if pretraining else self.trainer
+        t0 = time.perf_counter()
+        state, chunk_metrics = trainer.compiled_chunk(state)(state)
+        metrics.update(jax.device_get(chunk_metrics))
+        chunk_s = time.perf_counter() - t0
+        progress.env_steps += self.train_config.chunk_steps
+        boundary = jax.random.fold_in(key, progress.env_steps)
+        if pretraining:
+            state = self.refresh(state)
+        if progress.env_steps >= self.pretrain_end and not progress.critic_reset:
+            state = self.reset_critic(state, jax.random.fold_in(boundary, _RESET))
+            progress.critic_reset = True
+        if progress.next_session <= progress.env_steps < total_steps:  # none at the very end
+            progress.next_session += self.config.session_every
+            q = self.queries(state, jax.random.fold_in(boundary, _QUERY))
+            pipeline.send(q.frames_0, q.frames_1, q.images_0, q.images_1,
+                          q.progress_0, q.progress_1)
+        progress.labels_sent = pipeline.sent_per_seed
+        metrics.update(pipeline.stats())
+        metrics["time/chunk_s"] = chunk_s
+        return state, metrics
+
+    def evaluate(self, state: TrainState, key: jax.Array, episodes: int) -> dict[str, np.ndarray]:
+        return jax.device_get(self.trainer.evaluate_jit(state.seeds.sac, key, episodes))
+
+    # ------------------------------------------------------------------ all of it
     def run(self, oracle: Oracle, *, seeds: int, steps: int, seed: int = 0,
             eval_episodes: int = 10, synchronous: bool = False, logger: Any = None,
             progress_bar: bool = True) -> RLVLMFResult:
@@ -86,48 +166,21 @@ class RLVLMF:
         t_start = time.perf_counter()
         key = jax.random.PRNGKey(seed)
         k_init, k_loop = jax.random.split(key)
-        state = self.pretrainer.init(k_init, seeds)
-        c = self.config
-        pipeline = LabelPipeline(oracle, c.budget, c.queries_per_session, synchronous)
-        chunk_steps = self.train_config.chunk_steps
-        history, env_steps, next_session, critic_reset = [], 0, self.pretrain_end, False
-        bar = _bar(steps, progress_bar)
+        state, progress = self.init(k_init, seeds)
+        pipeline = self.pipeline(oracle, synchronous)
+        history: list[dict[str, Any]] = []
+        bar = progress_bar_for(steps, progress_bar)
         try:
-            while env_steps < steps:
-                k_loop, k_learn, k_query, k_reset, k_align = jax.random.split(k_loop, 5)
-                metrics: dict[str, Any] = {}
-                for pairs in pipeline.collect():
-                    state, learned = self.learn(state, pairs, k_learn)
-                    metrics.update(jax.device_get(learned))
-                    reward, progress = jax.device_get(self.alignment(state, k_align))
-                    metrics["reward/spearman_gt"] = np.array(
-                        [rwd.spearman(r, p) for r, p in zip(reward, progress)])
-                pretraining = env_steps < self.pretrain_end
-                trainer = self.pretrainer if pretraining else self.trainer
-                t0 = time.perf_counter()
-                state, chunk_metrics = trainer.compiled_chunk(state)(state)
-                metrics.update(jax.device_get(chunk_metrics))
-                env_steps += chunk_steps
-                if pretraining:
-                    state = self.refresh(state)
-                if env_steps >= self.pretrain_end and not critic_reset:
-                    state, critic_reset = self.reset_critic(state, k_reset), True
-                if env_steps >= next_session and env_steps < steps:  # none at the very end
-                    next_session += c.session_every
-                    q = self.queries(state, k_query)
-                    pipeline.send(q.frames_0, q.frames_1, q.images_0, q.images_1,
-                                  q.progress_0, q.progress_1)
-                scalars = {**pipeline.stats(), "time/chunk_s": time.perf_counter() - t0}
-                record = {"step": env_steps, **metrics, **scalars}
-                history.append(record)
+            while progress.env_steps < steps:
+                state, metrics = self.advance(state, progress, pipeline, k_loop, steps)
+                history.append({"step": progress.env_steps, **metrics})
                 if logger is not None:
-                    logger.log(env_steps, metrics, scalars)
-                bar.update(chunk_steps)
+                    logger.log(progress.env_steps, metrics)
+                bar.update(self.train_config.chunk_steps)
                 bar.set_postfix(labels=pipeline.sent_per_seed, refresh=False)
-            for pairs in pipeline.drain():  # labels still in flight are paid for: keep them
-                state, learned = self.learn(state, pairs, k_loop)
-            ev = self.trainer.evaluate_jit(state.seeds.sac, jax.random.fold_in(key, 1), eval_episodes)
-            final_eval = jax.device_get(ev)
+            # labels still in flight are paid for: keep them
+            state, _ = self.absorb(state, pipeline, k_loop, progress.env_steps, wait=True)
+            final_eval = self.evaluate(state, jax.random.fold_in(key, 1), eval_episodes)
         finally:
             bar.close()
             pipeline.close()
@@ -135,9 +188,8 @@ class RLVLMF:
                             time.perf_counter() - t_start)
 
 
-def _bar(total: int, enabled: bool):
-    from tqdm import tqdm
+def progress_bar_for(total: int, enabled: bool, initial: int = 0, desc: str = "rl-vlm-f"):
+    from tqdm.auto import tqdm
 
-    return tqdm(total=total, unit="step", disable=not enabled, dynamic_ncols=True,
-                desc="rl-vlm-f")
-
+    return tqdm(total=total, initial=initial, unit="step", unit_scale=True,
+                disable=not enabled, dynamic_ncols=True, desc=desc)

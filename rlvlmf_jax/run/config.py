@@ -26,6 +26,8 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from rlvlmf_jax.pebble.core import PebbleConfig, check_schedule
+from rlvlmf_jax.run.teacher import TeacherConfig
 from rlvlmf_jax.sac.config import SACConfig
 from rlvlmf_jax.sac.training import TrainConfig
 
@@ -33,7 +35,7 @@ from rlvlmf_jax.sac.training import TrainConfig
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 if not CONFIG_DIR.is_dir():  # an editable install: the repository's configs/
     CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-REWARDS = ("gt", "sparse")
+REWARDS = ("gt", "sparse", "learned")
 
 
 def config_dirs() -> list[Path]:
@@ -97,8 +99,9 @@ class RunConfig:
     task: str = "cartpole"
     """Registered task name (`rlvlmf tasks` lists them)."""
     reward: str = "gt"
-    """Reward the learner trains on: gt (the task's dense reward) or sparse (1 on the
-    steps where the task's success test holds)."""
+    """Reward the learner trains on: gt (the task's dense reward), sparse (1 on the
+    steps where the task's success test holds) or learned (RL-VLM-F: a reward model
+    fitted to the oracle's preference labels, see the pebble and oracle sections)."""
     steps: int = 1_000_000
     """Environment steps per seed (all num_envs environments together)."""
     seeds: int = 1
@@ -115,6 +118,10 @@ class RunConfig:
     """Evaluation schedule."""
     log: LogConfig = LogConfig()
     """Logging and checkpoints."""
+    pebble: PebbleConfig = PebbleConfig()
+    """reward=learned: feedback schedule, reward model, PEBBLE pre-training."""
+    oracle: TeacherConfig = TeacherConfig()
+    """reward=learned: who labels the pairs."""
 
     def validate(self) -> None:
         if self.reward not in REWARDS:
@@ -127,8 +134,10 @@ class RunConfig:
                 f"steps ({self.steps}) must be a positive multiple of train.chunk_steps "
                 f"({chunk})"
             )
-        for section in (self.sac, self.train, self.eval, self.log):
+        for section in (self.sac, self.train, self.eval, self.log, self.pebble, self.oracle):
             section.validate()
+        if self.reward == "learned":
+            check_schedule(self.train, self.pebble)
 
 
 # ---------------------------------------------------------------------------- parsing

@@ -29,7 +29,7 @@ def load_policy(run_dir: Path, step: int | None = None):
     """``(config, trainer, sac states [S], step)`` from a run's checkpoint (the newest
     one unless ``step``), without reading the replay buffers."""
     config = cfg.load(run_dir / "config.json")
-    trainer = loop.make_trainer(config)
+    trainer, abstract = _trainer_and_abstract_state(config)
     ckpt = Checkpointer(run_dir / "checkpoints", keep=config.log.keep_checkpoints)
     try:
         step = ckpt.latest_step() if step is None else step
@@ -37,10 +37,21 @@ def load_policy(run_dir: Path, step: int | None = None):
             raise cfg.ConfigError(f"{run_dir} has no checkpoint yet")
         if step not in ckpt.all_steps():
             raise cfg.ConfigError(f"{run_dir} has no checkpoint at step {step}")
-        state, _ = ckpt.restore(step, loop.abstract_state(trainer, config), items=("state",))
+        state, _ = ckpt.restore(step, abstract, items=("state",))
     finally:
         ckpt.close()
     return config, trainer, state.seeds.sac, step
+
+
+def _trainer_and_abstract_state(config: cfg.RunConfig):
+    if config.reward == "learned":
+        from rlvlmf_jax.run.learned import make_algo
+
+        algo = make_algo(config)
+        key = jax.random.PRNGKey(config.seed)
+        return algo.trainer, jax.eval_shape(lambda k: algo.init(k, config.seeds)[0], key)
+    trainer = loop.make_trainer(config)
+    return trainer, loop.abstract_state(trainer, config)
 
 
 def evaluate_run(run_dir: Path, episodes: int | None = None, step: int | None = None) -> dict:

@@ -51,6 +51,8 @@ class RunResult:
 def make_trainer(config: cfg.RunConfig, task: Any | None = None) -> Trainer:
     """The trainer of ``config``; without an explicit ``task``, trainers (and so their
     compiled programs) are shared by runs of the same task and learner settings."""
+    if config.reward not in REWARD_SOURCES:
+        raise cfg.ConfigError(f"reward {config.reward!r} has no SAC-only trainer")
     if task is not None:
         return Trainer(task, config.sac, config.train, REWARD_SOURCES[config.reward])
     return _cached_trainer(config.task, config.reward, config.sac, config.train)
@@ -112,7 +114,12 @@ def train(
 ) -> RunResult:
     """Trains ``config`` into ``run_dir``; with ``resume`` continues from its newest
     checkpoint. ``max_chunks`` stops this call early (as if interrupted there);
-    ``task`` overrides the registry lookup of ``config.task``."""
+    ``task`` overrides the registry lookup of ``config.task``. A learned-reward
+    config runs RL-VLM-F (:func:`rlvlmf_jax.run.learned.train_learned`)."""
+    if config.reward == "learned":
+        from rlvlmf_jax.run.learned import train_learned
+
+        return train_learned(config, run_dir, resume=resume, max_chunks=max_chunks, task=task)
     t_start = time.perf_counter()
     run_dir = Path(run_dir)
     trainer = make_trainer(config, task)
@@ -199,8 +206,10 @@ def _advance(bar, steps: int, metrics: dict, scalars: dict) -> None:
     bar.update(steps)
 
 
-def _write_summary(run_dir: Path, final_eval: dict, wall_s: float, compile_s: float, steps: int):
-    out: dict[str, Any] = {"env_steps": steps, "wall_s": wall_s, "compile_s": compile_s}
+def _write_summary(run_dir: Path, final_eval: dict, wall_s: float, compile_s: float, steps: int,
+                   extra: dict[str, float] | None = None):
+    out: dict[str, Any] = {"env_steps": steps, "wall_s": wall_s, "compile_s": compile_s,
+                           **(extra or {})}
     for key, values in final_eval.items():
         mean, stderr, per_seed = summarize(values)
         out[key] = {"mean": mean, "stderr": stderr, "per_seed": per_seed}

@@ -2,8 +2,9 @@
 
 ::
 
-    rlvlmf train TASK [--reward gt|sparse] [--seeds N] [--steps N] [--config PRESET]
-                 [--out RUN_DIR] [--resume RUN_DIR] [section.key=value ...]
+    rlvlmf train TASK [--reward gt|sparse|learned] [--oracle KIND] [--seeds N]
+                 [--steps N] [--config PRESET] [--out RUN_DIR] [--resume RUN_DIR]
+                 [section.key=value ...]
     rlvlmf eval RUN_DIR [--episodes N] [--no-gif] [--gif-episodes N] [--size PX]
 
 Overrides may come before or after the options (``sac.batch_size=256
@@ -20,9 +21,13 @@ import time
 from pathlib import Path
 
 from rlvlmf_jax.run import config as cfg
+from rlvlmf_jax.run.teacher import KINDS
 
 _EXAMPLES = """\
 examples:
+  rlvlmf train cartpole --reward learned --config cartpole_cpu
+  rlvlmf train cartpole --reward learned --oracle gt pebble.budget=2000
+  rlvlmf train drawer-open --reward learned --oracle vlm --backend gemini
   rlvlmf train cartpole --reward gt --seeds 8 --steps 200000
   rlvlmf train cartpole --config configs/cartpole_fast.toml sac.batch_size=256
   rlvlmf train --resume runs/cartpole-gt-20250101-120000
@@ -60,14 +65,21 @@ def register(subparsers) -> None:
     p = _add_parser(
         subparsers,
         "train",
-        help="train SAC on a task (GT dense or sparse reward)",
-        description="Train SAC on a task; several seeds run as one vmapped program.",
+        help="train SAC on a task: GT dense/sparse reward, or RL-VLM-F's learned reward",
+        description="Train SAC on a task; several seeds run as one vmapped program. "
+        "--reward learned runs RL-VLM-F: a reward model fitted to preference labels "
+        "from the --oracle (offline by default: no key, no network).",
         epilog=_EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("task", nargs="?", help="task name (see `rlvlmf tasks`)")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
     p.add_argument("--reward", choices=cfg.REWARDS, help="reward source (default gt)")
+    p.add_argument("--oracle", choices=KINDS, help="--reward learned: who labels "
+                   "(default simulated-vlm; = oracle.kind)")
+    v = p.add_argument_group("VLM oracle (--oracle vlm); API keys only via environment variables")
+    for flag, key, text in _VLM_FLAGS:
+        v.add_argument(flag, metavar=key.split(".")[1].upper(), dest=key, help=text)
     p.add_argument("--seeds", type=int, help="independent runs trained together")
     p.add_argument("--steps", type=int, help="environment steps per seed")
     p.add_argument("--config", metavar="PRESET", help="preset name in configs/ or TOML path")
@@ -91,6 +103,16 @@ def register(subparsers) -> None:
     e.set_defaults(func=_eval)
 
 
+_VLM_FLAGS = (
+    ("--backend", "oracle.backend", "openai, gemini, vllm, ollama, or a name in --oracle-config"),
+    ("--model", "oracle.model", "model that sees the images"),
+    ("--base-url", "oracle.base_url", "API root, e.g. http://127.0.0.1:8000/v1"),
+    ("--api-key-env", "oracle.api_key_env", "NAME of the environment variable holding the key"),
+    ("--oracle-config", "oracle.config_file", "TOML/JSON file with named backends and prices"),
+    ("--prompt", "oracle.prompt", "two_stage (the paper's) or single_stage"),
+)
+
+
 def _split_words(args) -> tuple[str | None, list[str]]:
     words = ([args.task] if args.task else []) + list(args.overrides)
     task = None
@@ -109,6 +131,11 @@ def _config_from_args(args, task: str | None, words: list[str], base: cfg.RunCon
         overrides["seeds"] = args.seeds
     if args.steps is not None:
         overrides["steps"] = args.steps
+    if args.oracle is not None:
+        overrides["oracle.kind"] = args.oracle
+    for _, key, _ in _VLM_FLAGS:
+        if getattr(args, key, None) is not None:
+            overrides[key] = getattr(args, key)
     if base is None:
         return cfg.resolve(task, args.reward or "gt", args.config, overrides)
     if not (task or args.config or args.reward):
@@ -143,21 +170,33 @@ def _train(args) -> int:
 
     from rlvlmf_jax.run import loop
 
+    from rlvlmf_jax.oracle.config import OracleConfigError
+    from rlvlmf_jax.oracle.transport import FatalOracleError
+
     enable_compile_cache()
     try:
         result = loop.train(config, run_dir, resume=bool(args.resume))
-    except cfg.ConfigError as err:
-        raise UsageError(str(err)) from None
+    except (cfg.ConfigError, OracleConfigError, FatalOracleError) as err:
+        raise UsageError(f"{err} (run directory: {run_dir})") from None
     print(f"run directory: {run_dir}")
+    first = "first chunk" if config.reward == "learned" else "compile"
     print(
         f"{result.env_steps} env steps per seed x {config.seeds} seeds in "
-        f"{result.wall_s:.1f} s (compile {result.compile_s:.1f} s)"
+        f"{result.wall_s:.1f} s ({first} {result.compile_s:.1f} s)"
     )
     from rlvlmf_jax.run.logger import summarize
 
     for key, values in sorted(result.final_eval.items()):
         mean, stderr, _ = summarize(values)
         print(f"{key}: {mean:.4g} ± {stderr:.2g}")
+    if config.reward == "learned" and (run_dir / "summary.json").is_file():
+        import json
+
+        summary = json.loads((run_dir / "summary.json").read_text())
+        print(f"labels per seed: {summary.get('labels/sent_per_seed', 0):.0f}, "
+              f"label accuracy vs GT: {summary.get('analysis/label_accuracy', float('nan')):.3f}, "
+              f"reward-vs-progress Spearman: {summary.get('analysis/spearman_replay', float('nan')):.3f}")
+        print(f"figures: {run_dir / 'label_accuracy.png'}, {run_dir / 'reward_alignment.png'}")
     return 0
 
 

@@ -1,0 +1,150 @@
+"""Which teacher labels a learned-reward run, as one config section (``oracle.*``).
+
+``oracle.kind`` picks it:
+
+* ``gt`` -- :class:`~rlvlmf_jax.oracle.teachers.GTPreference`, B-Pref's scripted teacher
+  (perfect by default; ``beta``, ``epsilon``, ``gamma``, ``skip_threshold`` and
+  ``equal_threshold`` add its noise models);
+* ``simulated-vlm`` -- :class:`~rlvlmf_jax.oracle.teachers.SimulatedVLM`, offline, with
+  the paper's VLM error profile (accuracy rising with the progress gap);
+* ``mock-vlm`` -- the real HTTP client against the bundled mock server started on
+  loopback (the whole VLM path, no network, no key; the mock's answers follow
+  ``mock_rule``, not the task);
+* ``vlm`` -- a real VLM: ``backend`` (openai, gemini, vllm, ollama, or one named in
+  ``config_file``), ``model``, ``base_url``, ``api_key_env``; the key itself is read
+  from that environment variable and never written anywhere.
+
+``latency_s`` with ``in_flight`` delays every session as an oracle answering each pair
+after ``latency_s`` seconds, ``in_flight`` pairs at a time, would (benchmarks).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+KINDS = ("gt", "simulated-vlm", "mock-vlm", "vlm")
+
+
+@dataclasses.dataclass(frozen=True)
+class TeacherConfig:
+    kind: str = "simulated-vlm"
+    """Who labels the pairs: gt | simulated-vlm | mock-vlm | vlm."""
+    synchronous: bool = False
+    """Wait for every session's labels before the next chunk (reproducible runs); by
+    default labels arrive at the first chunk boundary after they are ready."""
+    seed: int = 0
+    """Seed of the scripted teachers' randomness (the run's seed is added)."""
+    beta: float = math.inf
+    """gt: rationality of B-Pref's stochastic teacher (inf: always the better one)."""
+    epsilon: float = 0.0
+    """gt: probability a label is flipped."""
+    gamma: float = 1.0
+    """gt: myopic discount over a segment's frames (1: none)."""
+    skip_threshold: float = -math.inf
+    """gt: no label when both frames' progress is below this."""
+    equal_threshold: float = 0.0
+    """gt: answer "equal" when the progress gap is below this (0: never)."""
+    progress_range: float = 0.0
+    """simulated-vlm: span of the task's progress the gap is divided by (0: the task's
+    own, 1 when it declares none)."""
+    latency_s: float = 0.0
+    """Extra seconds each pair takes (benchmarks of a slow oracle); 0: none."""
+    in_flight: int = 8
+    """Pairs answered at once, with latency_s and for the VLM clients."""
+    backend: str = ""
+    """vlm: backend name (openai, gemini, vllm, ollama, or one in config_file)."""
+    config_file: str = ""
+    """vlm: TOML/JSON oracle config with named backends, prices and [oracle] settings."""
+    model: str = ""
+    """vlm: model that sees the images (empty: the backend's)."""
+    base_url: str = ""
+    """vlm: API root (empty: the backend's)."""
+    api_key_env: str = ""
+    """vlm: environment variable holding the API key (empty: the backend's)."""
+    prompt: str = "two_stage"
+    """vlm/mock-vlm: two_stage (the paper's) or single_stage (its ablation)."""
+    cache: str = ""
+    """vlm/mock-vlm: SQLite label cache (empty: RUN_DIR/labels.sqlite); a rerun or a
+    resumed run never pays for the same pair twice."""
+    mock_rule: str = "random"
+    """mock-vlm: the mock server's verdict rule (first, second, none, brighter, darker,
+    random)."""
+
+    def validate(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"oracle.kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        if self.latency_s < 0 or self.in_flight < 1:
+            raise ValueError("oracle.latency_s must be >= 0 and oracle.in_flight >= 1")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"oracle.epsilon must be in [0, 1], got {self.epsilon}")
+        if self.progress_range < 0:
+            raise ValueError("oracle.progress_range must be >= 0")
+        if self.prompt not in ("two_stage", "single_stage"):
+            raise ValueError(f"oracle.prompt must be two_stage or single_stage, got {self.prompt!r}")
+
+
+class _MockOracle:
+    """The VLM client talking to a mock server it owns (closed together)."""
+
+    def __init__(self, client, server):
+        self._client, self._server = client, server
+
+    def __getattr__(self, name: str):
+        return getattr(self._client, name)
+
+    def label(self, pairs):
+        return self._client.label(pairs)
+
+    def submit(self, pairs):
+        return self._client.submit(pairs)
+
+    def close(self) -> None:
+        try:
+            self._client.close()
+        finally:
+            self._server.stop()
+
+
+def make_teacher(config: TeacherConfig, task: Any, run_dir: Path | None, seed: int = 0):
+    """The oracle ``config`` describes, for ``task`` (goal text, progress range)."""
+    from rlvlmf_jax.oracle import teachers
+
+    if config.kind == "gt":
+        noise = teachers.NoiseModel(beta=config.beta, gamma=config.gamma, epsilon=config.epsilon,
+                                    skip_threshold=config.skip_threshold,
+                                    equal_threshold=config.equal_threshold)
+        oracle = teachers.GTPreference(noise, seed=config.seed + seed)
+    elif config.kind == "simulated-vlm":
+        span = config.progress_range or float(getattr(task, "progress_range", 1.0))
+        oracle = teachers.SimulatedVLM(progress_range=span, seed=config.seed + seed)
+    else:
+        oracle = _vlm_teacher(config, task, run_dir)
+    if config.latency_s > 0:
+        oracle = teachers.Delayed(oracle, config.latency_s, config.in_flight)
+    return oracle
+
+
+def _vlm_teacher(config: TeacherConfig, task: Any, run_dir: Path | None):
+    from rlvlmf_jax.oracle import config as oc
+    from rlvlmf_jax.oracle.vlm import VLMOracle
+
+    cache = config.cache or (str(run_dir / "labels.sqlite") if run_dir is not None else None)
+    settings = dict(prompt=config.prompt, max_in_flight=config.in_flight, cache_path=cache)
+    if config.kind == "mock-vlm":
+        from rlvlmf_jax.oracle.mock_server import MockConfig, MockVLMServer
+
+        server = MockVLMServer(MockConfig(answer=config.mock_rule)).start()
+        backend = oc.BackendConfig(name="mock", base_url=server.openai_url, model="mock-vlm",
+                                   api_key_env=None)
+        client = VLMOracle(oc.OracleConfig(backend=backend, **settings), task.goal)
+        return _MockOracle(client, server)
+    file = oc.load_config_file(config.config_file or None)
+    overrides = {"model": config.model, "base_url": config.base_url,
+                 "api_key_env": config.api_key_env}
+    oracle_config = oc.make_config(file, config.backend or None,
+                                   backend_overrides={k: v or None for k, v in overrides.items()},
+                                   **settings)
+    return VLMOracle(oracle_config, task.goal)
