@@ -64,6 +64,8 @@ class ClothPhysics:
     v: jax.Array  # [N, 3] particle velocities
     picker: jax.Array  # [3] picker position
     contact: jax.Array  # [N] int32 cloth-cloth contacts in the last substep (for friction)
+    peak_speed: jax.Array  # [] fastest particle during the last action, m/s (diagnostic)
+    end_speed: jax.Array  # [] fastest particle in the last substep, m/s (diagnostic: settling)
 
 
 @struct.dataclass
@@ -92,6 +94,7 @@ class ClothFold(ParticleTask):
         """``n`` particles a side over ``size`` m; ``stiffness`` (stretch, shear, bend) in
         [0, 1]; ``iterations`` constraint sweeps a substep; ``friction`` with the table;
         ``lift`` m is the carrying height; ``substeps`` of ``dt`` s make one action."""
+        _check_config(n, size, stiffness, iterations, friction, lift, substeps, dt)
         xml = resources.files("rlvlmf_jax.envs").joinpath("assets/cloth_fold.xml").read_text()
         super().__init__(xml, n_substeps=1)
         self.n, self.size = int(n), float(size)
@@ -141,8 +144,7 @@ class ClothFold(ParticleTask):
             off = jax.random.uniform(k_off, (2,), minval=-0.03, maxval=0.03)
             rot = jnp.array([[jnp.cos(a), -jnp.sin(a)], [jnp.sin(a), jnp.cos(a)]])
             x = x.at[:, :2].set(x[:, :2] @ rot.T + off)
-        return ClothPhysics(x=x, v=jnp.zeros_like(x), picker=x[self._corner],
-                            contact=jnp.zeros(x.shape[0], jnp.int32))
+        return _physics(x, x[self._corner])
 
     def _picker_path(self, i: jax.Array, start: jax.Array, place: jax.Array):
         """Picker position and whether it still holds the corner at substep ``i``:
@@ -168,10 +170,11 @@ class ClothFold(ParticleTask):
         p = jnp.where(held, p.at[self._corner].set(picker), p)
         wg = w.reshape(self.n, self.n)
         tether_rest = jnp.asarray(self._tether_rest)
-        rc = jnp.asarray(self._rc)
+        n = self.n
 
         def near_in_grid(i, j):  # grid neighbours: kept apart by the constraints instead
-            return jnp.all(jnp.abs(rc[i] - rc[j]) <= 1, -1)
+            (ri, ci), (rj, cj) = jnp.divmod(i, n), jnp.divmod(j, n)
+            return (jnp.abs(ri - rj) <= 1) & (jnp.abs(ci - cj) <= 1)
 
         if self.self_collision:  # partners found once per substep, within reach of a step
             reach = 1.5 * self.thickness
@@ -189,18 +192,23 @@ class ClothFold(ParticleTask):
 
         p, contact = jax.lax.fori_loop(0, self.iterations, sweep, (p, jnp.zeros(p.shape[0], jnp.int32)))
         p = jnp.where(held, p.at[self._corner].set(picker), p)
-        return ClothPhysics(x=p, v=(p - phys.x) / dt, picker=picker, contact=contact)
+        return phys.replace(x=p, v=(p - phys.x) / dt, picker=picker, contact=contact)
 
     def _advance(self, phys: ClothPhysics, action: jax.Array) -> ClothPhysics:
         place = action * PLACE_RANGE
         start = phys.x[self._corner]
 
-        def body(i, ph):
+        def body(i, carry):
+            ph, peak = carry
             picker, held = self._picker_path(i, start, place)
-            return self._substep(ph, picker, held)
+            ph = self._substep(ph, picker, held)
+            return ph, jnp.maximum(peak, _max_speed(ph.v))
 
-        phys = jax.lax.fori_loop(0, self.substeps, body, phys.replace(picker=start))
-        return phys.replace(v=jnp.zeros_like(phys.v))
+        init = (phys.replace(picker=start), jnp.zeros(()))
+        phys, peak = jax.lax.fori_loop(0, self.substeps, body, init)
+        # the cloth is at rest between actions (its residual speed is kept as end_speed)
+        return phys.replace(v=jnp.zeros_like(phys.v), peak_speed=peak,
+                            end_speed=_max_speed(phys.v))
 
     # ---------------------------------------------------------------- ground truth
     def fold_distance(self, x: jax.Array) -> jax.Array:
@@ -226,8 +234,7 @@ class ClothFold(ParticleTask):
         return ClothFrame(x=ph.x, picker=ph.picker)
 
     def frame_data(self, frame: ClothFrame) -> ClothPhysics:
-        return ClothPhysics(x=frame.x, v=jnp.zeros_like(frame.x), picker=frame.picker,
-                            contact=jnp.zeros(frame.x.shape[0], jnp.int32))
+        return _physics(frame.x, frame.picker)
 
     def _draw(self, renderer, frame: ClothFrame) -> jax.Array:
         data = self.scene_data(frame.picker[None])
@@ -240,6 +247,39 @@ class ClothFold(ParticleTask):
         layer = splat.splat(renderer, fovy, data, frame.x, 0.85 * self.spacing, FRONT, k,
                             surface_normals=normals, back_color=BACK)
         return splat.composite(scene.rgb, scene.depth, layer)
+
+
+def _physics(x: jax.Array, picker: jax.Array) -> ClothPhysics:
+    """Cloth at rest at ``x`` [N, 3] with the picker at ``picker`` [3]."""
+    zero = jnp.zeros(())
+    return ClothPhysics(x=x, v=jnp.zeros_like(x), picker=picker,
+                        contact=jnp.zeros(x.shape[0], jnp.int32), peak_speed=zero, end_speed=zero)
+
+
+def _max_speed(v: jax.Array) -> jax.Array:
+    return jnp.sqrt(jnp.max(jnp.sum(v * v, -1)))
+
+
+def _check_config(n, size, stiffness, iterations, friction, lift, substeps, dt) -> None:
+    """Raises a one-line ValueError for constructor arguments the physics cannot use."""
+    ks = [float(k) for k in np.ravel(stiffness)]
+    problems = [
+        (not (isinstance(n, (int, np.integer)) and n >= 8),
+         f"n must be an integer >= 8 (particles a side; the state subsamples 8 x 8), got {n!r}"),
+        (not size > 0, f"size must be > 0 m, got {size!r}"),
+        (len(ks) != 3 or not all(0.0 <= k <= 1.0 for k in ks),
+         f"stiffness must be 3 values (stretch, shear, bend) in [0, 1], got {stiffness!r}"),
+        (not (isinstance(iterations, (int, np.integer)) and iterations >= 1),
+         f"iterations must be an integer >= 1, got {iterations!r}"),
+        (not 0.0 <= friction <= 1.0, f"friction must be in [0, 1], got {friction!r}"),
+        (not lift > 0, f"lift must be > 0 m, got {lift!r}"),
+        (not (isinstance(substeps, (int, np.integer)) and substeps >= 1),
+         f"substeps must be an integer >= 1, got {substeps!r}"),
+        (not dt > 0, f"dt must be > 0 s, got {dt!r}"),
+    ]
+    for bad, message in problems:
+        if bad:
+            raise ValueError(f"cloth-fold: {message}")
 
 
 def expert_policy(task: ClothFold, state, key: jax.Array | None = None) -> jax.Array:

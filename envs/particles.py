@@ -129,9 +129,11 @@ def hash_neighbors(x: jax.Array, cell: float, per_cell: int, table: int) -> jax.
 
     A spatial hash (Teschner et al. 2003): particles sorted by the hash of their cell,
     then for each of the 27 cells around a particle the first ``per_cell`` particles of
-    that cell are read off the sorted list (``searchsorted`` finds where a cell starts).
-    Missing entries are -1. Hash collisions only add candidates, which the caller's
-    distance test rejects; a cell with more than ``per_cell`` particles drops some.
+    that cell are read off the sorted list. Where each hash value starts in the sorted
+    list is one ``scatter-min`` into a ``table``-sized array, so a lookup is one gather
+    (a binary search per lookup cost twice as much on a CPU). Missing entries are -1.
+    Hash collisions only add candidates, which the caller's distance test rejects; a
+    cell with more than ``per_cell`` particles drops some.
     """
     n = x.shape[0]
     c = jnp.floor(x / cell).astype(jnp.int32)  # [N, 3]
@@ -145,10 +147,11 @@ def hash_neighbors(x: jax.Array, cell: float, per_cell: int, table: int) -> jax.
     sk = k[order]
     off = jnp.asarray(np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3))
     nk = key(c[:, None, :] + off[None])  # [N, 27]
-    start = jnp.searchsorted(sk, nk.ravel()).reshape(n, 27)
-    slot = jnp.minimum(start[..., None] + jnp.arange(per_cell), n - 1)  # [N, 27, K]
-    ok = sk[slot] == nk[..., None]
-    cand = jnp.where(ok, order[slot], -1)
+    first = jnp.full((table,), n, jnp.int32).at[sk].min(jnp.arange(n, dtype=jnp.int32))
+    slot = first[nk][..., None] + jnp.arange(per_cell, dtype=jnp.int32)  # [N, 27, K]
+    safe = jnp.minimum(slot, n - 1)
+    ok = (slot < n) & (sk[safe] == nk[..., None])
+    cand = jnp.where(ok, order[safe], -1)
     return cand.reshape(n, -1)
 
 
@@ -211,6 +214,7 @@ class FluidParams(NamedTuple):
     s_corr_dq: float  # as a fraction of h
     viscosity: float  # XSPH c
     iterations: int
+    min_distance: float = 0.0  # particles closer than this are pushed apart (0: off)
 
 
 def poly6(r2, h):
@@ -219,11 +223,10 @@ def poly6(r2, h):
     return jnp.where(r2 < h * h, c * (h * h - r2) ** 3, 0.0)
 
 
-def spiky_grad(d, r, h):
-    """Gradient of the spiky kernel at offset ``d`` [..., 3] of length ``r`` [...]."""
+def spiky_grad_scale(r, h):
+    """The spiky kernel's gradient as a multiple of the offset: ``grad W = s(r) d``."""
     c = -45.0 / (jnp.pi * h**6)
-    mag = jnp.where((r < h) & (r > 1e-9), c * (h - r) ** 2 / jnp.maximum(r, 1e-9), 0.0)
-    return mag[..., None] * d
+    return jnp.where((r < h) & (r > 1e-9), c * (h - r) ** 2 / jnp.maximum(r, 1e-9), 0.0)
 
 
 def rest_density_of_lattice(spacing: float, h: float) -> float:
@@ -236,32 +239,65 @@ def rest_density_of_lattice(spacing: float, h: float) -> float:
     return float(np.sum(np.where(r2 < h * h, c * (h * h - r2) ** 3, 0.0)))
 
 
+_TIE_DIRECTION = np.array([1.0, 0.618, 0.382]) / np.linalg.norm([1.0, 0.618, 0.382])
+
+
 def fluid_density_solve(p: jax.Array, prm: FluidParams, collide) -> jax.Array:
     """Macklin & Mueller 2013, Algorithm 1, lines 8-19: density constraint iterations
-    with ``collide(p) -> p`` (the container) applied after every position update."""
+    with ``collide(p) -> p`` (the container) applied after every position update.
+
+    Every pair term is a scalar times the offset ``d_ij`` (the spiky gradient is
+    ``s(r) d``), so the sums are taken over scalars and only two [N, N, 3] products
+    remain per iteration (the gradient sum and the position correction).
+    """
     h = prm.h
-    dq2 = (prm.s_corr_dq * h) ** 2
-    w_dq = poly6(jnp.asarray(dq2), h)
+    w_dq = poly6(jnp.asarray((prm.s_corr_dq * h) ** 2), h)
+    # Particles closer than ``min_distance`` are pushed apart (FleX's particle collision
+    # distance): the unilateral density constraint does nothing where the neighbourhood
+    # is thin, and the container's projection clamps particles into its corners, so two
+    # clamped into the same corner stayed merged for good (a 64-particle glass ended
+    # with a third of its particles in coincident pairs). A coincident pair has no
+    # direction of its own; it gets a fixed antisymmetric one, sign(i - j) u.
+    n = p.shape[0]
+    order = jnp.sign(jnp.arange(n)[:, None] - jnp.arange(n)[None, :]).astype(p.dtype)
+    r_min = 1e-3 * h
+    tie = order[..., None] * jnp.asarray(_TIE_DIRECTION, p.dtype) * r_min  # [N, N, 3]
+    tie_r2 = jnp.abs(order) * r_min * r_min  # 0 on the diagonal
+    inv_rho0 = 1.0 / prm.rest_density
 
     def body(_, p):
         d = p[:, None, :] - p[None, :, :]  # [N, N, 3]
         r2 = jnp.sum(d * d, -1)
+        merged = r2 < r_min * r_min
+        d = jnp.where(merged[..., None], tie, d)  # i == j stays 0: tie's diagonal is 0
+        r2 = jnp.where(merged, tie_r2, r2)
         r = jnp.sqrt(r2 + 1e-12)
-        rho = jnp.sum(poly6(r2, h), 1)
+        w = poly6(r2, h)
         # unilateral (C >= 0): only compression is corrected. Free-surface particles have
         # too few neighbours, and pulling them in (C < 0) makes small bodies of fluid
         # clump and blow up; cohesion is left to the artificial pressure term.
-        c = jnp.maximum(rho / prm.rest_density - 1.0, 0.0)
-        grad = spiky_grad(d, r, h) / prm.rest_density  # d W_ij / d p_i, scaled
-        g_i = jnp.sum(grad, 1)
-        denom = jnp.sum(g_i * g_i, -1) + jnp.sum(jnp.sum(grad * grad, -1), 1)
+        c = jnp.maximum(jnp.sum(w, 1) * inv_rho0 - 1.0, 0.0)
+        g = spiky_grad_scale(r, h) * inv_rho0  # d W_ij / d p_i = g_ij d_ij, scaled
+        g_i = jnp.sum(g[..., None] * d, 1)
+        denom = jnp.sum(g_i * g_i, -1) + jnp.sum(g * g * r2, 1)
         lam = -c / (denom + prm.eps)
-        s_corr = -prm.s_corr_k * (poly6(r2, h) / w_dq) ** 4
-        coef = lam[:, None] + lam[None, :] + s_corr
-        dp = jnp.sum(coef[..., None] * grad, 1)
-        return collide(p + dp)
+        coef = (lam[:, None] + lam[None, :]) * g
+        if prm.s_corr_k:
+            coef = coef - prm.s_corr_k * (w / w_dq) ** 4 * g
+        if prm.min_distance > 0:
+            coef = coef + separation_scale(r2, r, prm.min_distance)
+        return collide(p + jnp.sum(coef[..., None] * d, 1))
 
     return jax.lax.fori_loop(0, prm.iterations, body, p)
+
+
+def separation_scale(r2: jax.Array, r: jax.Array, dist: float) -> jax.Array:
+    """[N, N] Jacobi correction, as a multiple of the offsets p_i - p_j, that moves pairs
+    closer than ``dist`` apart: each particle half of every overlap, averaged over its
+    overlaps. ``r2``, ``r`` [N, N] squared and plain pair distances (diagonal 0)."""
+    hit = (r < dist) & (r2 > 0)
+    share = jnp.where(hit, 0.5 * (dist - r) / r, 0.0)
+    return share / jnp.maximum(jnp.sum(hit, 1), 1)[:, None]
 
 
 def xsph(p: jax.Array, v: jax.Array, prm: FluidParams) -> jax.Array:

@@ -44,6 +44,7 @@ MAX_SPEED = 0.5  # m/s of glass motion at |action| = 1
 X_RANGE = (-0.25, 0.9)  # the glass stays on this stretch of the table
 SPILL_PENALTY = 10.0  # the authors' water_penalty_coef
 RIM = (0.015, 0.035)  # m of glass above the water's rest level
+MIN_DISTANCE = 0.5 * SPACING  # no two particles closer (keeps them from merging)
 SUCCESS_DISTANCE = 0.05
 SUCCESS_SPILL = 0.05
 WATER = (0.20, 0.45, 0.95)
@@ -89,6 +90,7 @@ class PassWater(ParticleTask):
         """``dims``: particles along x, y, z of the initial block (their product is the
         particle count); ``substeps`` of ``dt`` s per step; ``iterations`` of the density
         solve per substep; ``randomize`` the glass size and start at reset."""
+        _check_config(dims, substeps, dt, iterations)
         xml = resources.files("rlvlmf_jax.envs").joinpath("assets/pass_water.xml").read_text()
         super().__init__(xml, n_substeps=1)
         self.dims = tuple(int(d) for d in dims)
@@ -103,6 +105,7 @@ class PassWater(ParticleTask):
         self.fluid = pbd.FluidParams(
             h=h, rest_density=pbd.rest_density_of_lattice(SPACING, h), eps=0.0,
             s_corr_k=0.0, s_corr_dq=0.3, viscosity=0.05, iterations=int(iterations),
+            min_distance=MIN_DISTANCE,
         )
         # relaxation (Macklin eq. 11) relative to the constraint gradient of the lattice
         scale = _lattice_gradient_norm(SPACING, h, self.fluid.rest_density)
@@ -242,6 +245,22 @@ class PassWater(ParticleTask):
         origin, dirs = renderer.rays(data)
         centers, half = self.glass_boxes(frame.glass)
         return splat.translucent_boxes(origin, dirs, centers, half, GLASS, GLASS_ALPHA, rgb, depth)
+
+
+def _check_config(dims, substeps, dt, iterations) -> None:
+    """Raises a one-line ValueError for constructor arguments the physics cannot use."""
+    is_int = lambda v: isinstance(v, (int, np.integer)) and not isinstance(v, bool)  # noqa: E731
+    ok_dims = np.ndim(dims) == 1 and len(dims) == 3 and all(is_int(d) and d >= 1 for d in dims)
+    problems = [
+        (not ok_dims, f"dims must be 3 positive integers (particles along x, y, z), got {dims!r}"),
+        (not (is_int(substeps) and substeps >= 1), f"substeps must be an integer >= 1, got {substeps!r}"),
+        (not dt > 0, f"dt must be > 0 s, got {dt!r}"),
+        (not (is_int(iterations) and iterations >= 1),
+         f"iterations must be an integer >= 1, got {iterations!r}"),
+    ]
+    for bad, message in problems:
+        if bad:
+            raise ValueError(f"pass-water: {message}")
 
 
 def _lattice_gradient_norm(spacing: float, h: float, rest_density: float) -> float:

@@ -121,6 +121,7 @@ class RopeStraighten(Task):
         At reset every joint bends by a curl drawn from ``curl`` (rad, either sense) plus
         uniform noise of half-width ``bend_noise``: an arc whose ends are 0.05-0.85 of the
         rope length apart, so no episode starts solved."""
+        _check_config(n_links, length, radius, stiffness, damping, curl, bend_noise)
         super().__init__(rope_xml(n_links, length, radius, stiffness, damping), n_substeps=5)
         self.n_links, self.length, self.radius = int(n_links), float(length), float(radius)
         self.curl, self.bend_noise = tuple(map(float, curl)), float(bend_noise)
@@ -195,6 +196,23 @@ class RopeStraighten(Task):
         target = mid + (target - mid) * scale
         return data.replace(mocap_pos=target)
 
+
+def _check_config(n_links, length, radius, stiffness, damping, curl, bend_noise) -> None:
+    """Raises a one-line ValueError for constructor arguments the model cannot use."""
+    curl_ok = np.ndim(curl) == 1 and len(curl) == 2 and 0 <= curl[0] <= curl[1]
+    problems = [
+        (not (isinstance(n_links, (int, np.integer)) and n_links >= 3),
+         f"n_links must be an integer >= 3, got {n_links!r}"),
+        (not length > 0, f"length must be > 0 m, got {length!r}"),
+        (not 0 < radius < length / 2, f"radius must be in (0, length / 2) m, got {radius!r}"),
+        (not stiffness >= 0, f"stiffness must be >= 0 N m/rad, got {stiffness!r}"),
+        (not damping >= 0, f"damping must be >= 0, got {damping!r}"),
+        (not curl_ok, f"curl must be (low, high) rad with 0 <= low <= high, got {curl!r}"),
+        (not bend_noise >= 0, f"bend_noise must be >= 0 rad, got {bend_noise!r}"),
+    ]
+    for bad, message in problems:
+        if bad:
+            raise ValueError(f"rope-straighten: {message}")
 
 
 def expert_policy(task: RopeStraighten, state: State, key: jax.Array | None = None) -> jax.Array:

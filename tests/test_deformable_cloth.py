@@ -1,9 +1,10 @@
-"""Cloth Fold: spec, PBD physics (finite, conserved, bounded strain), ground truth,
-expert vs random over 50 episodes, images.
+"""Cloth Fold: spec, arguments, PBD physics (finite, calm, no particle lost or merged,
+bounded constraint violation), ground truth, expert vs random, images.
 
-The full 40 x 40 cloth plays one expert and one random episode (physics, images); the
-50-episode statistics use a 20 x 20 cloth of the same size, which runs the same code
-about four times cheaper on a CPU (the docs report the 40 x 40 figures: 50/50 and 0/50).
+The full 40 x 40 cloth plays one expert and one random episode (every test but the
+statistics). The 50 + 50 randomised episodes (marked slow) use a 20 x 20 cloth of the
+same size: the same code, four times cheaper on a CPU (100 episodes at 40 x 40 take
+about 4 minutes on the 2-core CI machine). Full-size figures are in docs/deformable.md.
 """
 
 import jax
@@ -17,6 +18,10 @@ from rlvlmf_jax.envs import particles as pbd
 
 N_EPISODES = 50
 STATS_N = 20
+MAX_SPEED = 5.0  # m/s: the picker peaks at ~1.7 m/s; a PBD blow-up is orders above
+# non-background pixel fraction of a 64 px top-down frame (the flat cloth: ~0.26)
+FLAT_FRACTION = (0.2, 0.32)
+ANY_FRACTION = (0.1, 0.4)
 
 
 def _episodes(task, keys, expert):
@@ -27,16 +32,41 @@ def _episodes(task, keys, expert):
         s0 = task.reset(k_reset)
         rand = jax.random.uniform(k_act, (2,), minval=-1.0, maxval=1.0)
         s1 = task.step(s0, jnp.where(use_expert, cf.expert_policy(task, s0), rand))
-        grid = s1.pipeline_state.x.reshape(task.n, task.n, 3)
+        ph = s1.pipeline_state
         return dict(
-            x0=s0.pipeline_state.x, x1=s1.pipeline_state.x, obs0=s0.obs, obs1=s1.obs,
+            x0=s0.pipeline_state.x, x1=ph.x, obs0=s0.obs, obs1=s1.obs,
             progress0=s0.info["progress"], progress=s1.info["progress"],
             success=s1.info["success"], done=s1.done, truncation=s1.info["truncation"],
-            strain=pbd.grid_strain(grid, task.passes),
+            peak_speed=ph.peak_speed, end_speed=ph.end_speed,
+            strain=pbd.grid_strain(ph.x.reshape(task.n, task.n, 3), task.passes),
             first=task.frame_state(s0), last=task.frame_state(s1),
         )
 
     return jax.device_get(jax.jit(jax.vmap(episode))(keys, expert))
+
+
+def _edge_strain(x, n, spacing):
+    """numpy: largest |length / rest - 1| per episode of the stretch and shear edges."""
+    g = x.reshape(-1, n, n, 3)
+
+    def worst(a, b, rest):
+        return np.abs(np.linalg.norm(g[b] - g[a], axis=-1) / rest - 1.0).max(axis=(1, 2))
+
+    stretch = np.maximum(worst(np.s_[:, :, :-1], np.s_[:, :, 1:], spacing),
+                         worst(np.s_[:, :-1], np.s_[:, 1:], spacing))
+    shear = np.maximum(worst(np.s_[:, :-1, :-1], np.s_[:, 1:, 1:], np.sqrt(2) * spacing),
+                       worst(np.s_[:, :-1, 1:], np.s_[:, 1:, :-1], np.sqrt(2) * spacing))
+    return stretch, shear
+
+
+def _min_pair_distance(x):
+    """numpy: closest distance between two particles, per episode."""
+    out = []
+    for xi in x:
+        d = np.linalg.norm(xi[:, None] - xi[None], axis=-1)
+        np.fill_diagonal(d, np.inf)
+        out.append(d.min())
+    return np.array(out)
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +81,12 @@ def full(task):
 
 
 @pytest.fixture(scope="module")
-def stats():
-    small = envs.make("cloth-fold", n=STATS_N)
+def small():
+    return envs.make("cloth-fold", n=STATS_N)
+
+
+@pytest.fixture(scope="module")
+def stats(small):
     keys = jax.random.split(jax.random.PRNGKey(5), 2 * N_EPISODES)
     return _episodes(small, keys, jnp.arange(2 * N_EPISODES) < N_EPISODES)
 
@@ -66,16 +100,54 @@ def test_spec(task):
     assert task.goal == "to fold the cloth diagonally from top left corner to bottom right corner"
 
 
-def test_episode_is_finite_conserved_and_bounded(task, full):
-    for key in ("x1", "obs1", "progress"):
+@pytest.mark.parametrize("kwargs, word", [
+    (dict(n=2), "n must be"), (dict(n=20.0), "n must be"), (dict(size=0.0), "size"),
+    (dict(stiffness=(1.0, 0.5)), "stiffness"), (dict(stiffness=(1.0, 2.0, 0.3)), "stiffness"),
+    (dict(iterations=0), "iterations"), (dict(friction=-0.1), "friction"),
+    (dict(lift=0.0), "lift"), (dict(substeps=0), "substeps"), (dict(dt=0.0), "dt"),
+])
+def test_bad_arguments_raise_a_one_line_error(kwargs, word):
+    with pytest.raises(ValueError, match=f"^cloth-fold: {word}") as err:
+        envs.make("cloth-fold", **kwargs)
+    assert "\n" not in str(err.value)
+
+
+def test_unknown_argument_is_named():
+    with pytest.raises(TypeError, match="colour"):
+        envs.make("cloth-fold", colour="red")
+
+
+def test_episode_is_finite_and_energy_stays_bounded(task, full):
+    for key in ("x1", "obs1", "progress", "peak_speed", "end_speed"):
         assert np.all(np.isfinite(full[key])), key
-    assert full["x1"].shape == (2, 40 * 40, 3)  # no particle made or lost
-    # the cloth stays on the table, near where it was
-    assert full["x1"][..., 2].min() >= task.thickness / 2 - 1e-6
+    # no particle ever moves faster than a few times the picker: no blow-up mid-action
+    assert np.all(full["peak_speed"] < MAX_SPEED), full["peak_speed"]
+    assert full["peak_speed"][0] > 0.5  # the corner really was carried
+    assert full["end_speed"][0] < 0.2, full["end_speed"]  # the expert's cloth settled
+    # potential energy bounded: on the table, at most a few layers high, near where it was
+    z = full["x1"][..., 2]
+    assert z.min() >= task.thickness / 2 - 1e-6 and z.max() < 4 * task.thickness
     assert np.abs(full["x1"][..., :2]).max() < 0.6
-    # constraint violation stays bounded: no stretch edge off its rest length by 50%
-    assert full["strain"].max() < 0.5, full["strain"]
     assert np.all(full["done"] == 1) and np.all(full["truncation"] == 1)
+
+
+def test_no_particle_is_lost_or_merged(task, full):
+    assert full["x1"].shape == (2, 40 * 40, 3)
+    # every particle still has its own place: none merged into another or sank into
+    # the layer below (grid neighbours are a spacing apart, layers a thickness)
+    gap = _min_pair_distance(full["x1"]) / task.spacing
+    assert np.all(gap > 0.4), gap
+    # the folded half lies on top of the half it was folded onto, every particle of it
+    x = full["x1"][0]
+    dz = x[task._half, 2] - x[task._mirror, 2]
+    assert dz.min() > 0.3 * task.thickness, dz.min() / task.thickness
+
+
+def test_constraint_violation_stays_bounded(task, full):
+    stretch, shear = _edge_strain(full["x1"], 40, task.spacing)
+    np.testing.assert_allclose(full["strain"], stretch, rtol=1e-4, atol=1e-5)  # vs numpy
+    assert stretch[0] < 0.1 and shear[0] < 0.3, (stretch, shear)  # the expert's fold
+    assert np.all(stretch < 0.3) and np.all(shear < 0.4), (stretch, shear)  # any placement
 
 
 def test_observation_is_picker_and_subsampled_grid(task, full):
@@ -102,31 +174,52 @@ def test_progress_against_numpy(task):
     rng = np.random.default_rng(0)
     noisy = folded + rng.normal(0.0, 0.01, folded.shape)
     for x, want in ((flat, 0.0), (folded, 1.0), (noisy, None)):
-        got = float(task.fold_distance(jnp.asarray(x, jnp.float32)))
-        got = 1.0 - got / task._flat_dist
+        got = float(task._progress(task.frame_data(cf.ClothFrame(jnp.asarray(x), jnp.zeros(3)))))
         np.testing.assert_allclose(got, ref(x) if want is None else want, atol=1e-4)
 
 
-def test_expert_folds_and_random_does_not(full, stats):
-    assert full["success"][0] == 1 and full["progress"][0] > 0.93  # the 40 x 40 expert
+def test_full_size_expert_folds_and_random_does_not(full):
+    assert np.all(np.abs(full["progress0"]) < 1e-4)  # starts flat
+    assert full["success"][0] == 1 and full["progress"][0] > 0.93
+    assert full["success"][1] == 0 and full["progress"][1] < 0.5
+
+
+@pytest.mark.slow
+def test_expert_succeeds_and_random_fails_over_50_episodes(small, stats):
     expert = stats["success"][:N_EPISODES].mean()
     rand = stats["success"][N_EPISODES:].mean()
     assert expert >= 0.9, expert
     assert rand <= 0.1, rand
     assert np.all(np.abs(stats["progress0"]) < 1e-4)  # every episode starts flat
-    assert np.all(np.isfinite(stats["progress"]))
+    # and every one of the 100 stays physical
+    assert np.all(np.isfinite(stats["x1"])) and np.all(stats["peak_speed"] < MAX_SPEED)
+    stretch, shear = _edge_strain(stats["x1"], STATS_N, small.spacing)
+    assert np.all(stretch < 0.3) and np.all(shear < 0.4), (stretch.max(), shear.max())
+    assert np.all(_min_pair_distance(stats["x1"]) > 0.4 * small.spacing)
+
+
+def _hidden(frame):
+    """The same frame with the cloth moved under the table: the background alone."""
+    return frame.replace(x=jnp.asarray(frame.x).at[..., 2].set(-1.0))
 
 
 def test_images_show_the_cloth_and_the_fold(task, full):
     frames = jax.tree.map(lambda a, b: np.stack([a, b]), full["first"], full["last"])
-    img = np.asarray(task.render(frames, 64)).astype(np.int32)  # [2 (t), 2 (episode), 64, 64, 3]
-    assert img.shape == (2, 2, 64, 64, 3)
-    cloth = img[..., 0] > img[..., 2] + 60  # yellow front / red back vs the grey table
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), frames, _hidden(frames))
+    img = np.asarray(task.render(both, 64)).astype(np.int32)  # [2 (cloth, bg), 2 (t), 2 (ep), ...]
+    assert img.shape == (2, 2, 2, 64, 64, 3)
+    shown, background = img[0], img[1]
+    assert np.all(background == background[0, 0])  # the scene alone is the same everywhere
+    cloth = np.abs(shown - background).max(-1) > 25  # [t, ep, H, W] non-background pixels
     frac = cloth.mean(axis=(-1, -2))
-    assert np.all((frac > 0.1) & (frac < 0.7)), frac
-    # folded in half: the expert's cloth covers about half the area it did flat
+    assert np.all((frac > ANY_FRACTION[0]) & (frac < ANY_FRACTION[1])), frac
+    assert np.all((frac[0] > FLAT_FRACTION[0]) & (frac[0] < FLAT_FRACTION[1])), frac[0]
+    # the picture changes as the cloth moves: folded in half, the expert's cloth covers
+    # about half the area it did flat, and the random placement changed it too
     ratio = frac[1, 0] / frac[0, 0]
     assert 0.35 < ratio < 0.7, ratio
-    # and shows its underside (red) where it was yellow
-    red_after = np.mean(cloth[1, 0] & (img[1, 0, ..., 1] < img[1, 0, ..., 0] * 0.6))
-    assert red_after > 0.5 * frac[1, 0], red_after
+    changed = (np.abs(shown[1] - shown[0]).max(-1) > 25).mean(axis=(-1, -2))
+    assert np.all(changed > 0.03), changed
+    # and the folded half shows its underside (red) where the cloth was yellow
+    red = cloth[1, 0] & (shown[1, 0, ..., 1] < shown[1, 0, ..., 0] * 0.6)
+    assert red.mean() > 0.5 * frac[1, 0], red.mean()

@@ -1,9 +1,11 @@
-"""Pass Water: spec, PBF physics (finite, calm, particles conserved), ground truth,
-expert vs random over 50 episodes, images.
+"""Pass Water: spec, arguments, PBF physics (finite, calm, every particle accounted for,
+none merged), ground truth, expert vs random, images.
 
-The default glass of 384 particles plays one expert and one random episode (physics,
-images); the 50-episode statistics use a 4 x 4 x 4 block (64 particles), the same
-code about 30 times cheaper on a CPU (all-pairs neighbours).
+The default glass of 384 particles plays one expert and one random episode (every
+test but the statistics). The 50 + 50 randomised episodes (marked slow) use a
+4 x 4 x 4 block (64 particles) in a glass sized to it: the same code, about 30 times
+cheaper on a CPU (all-pairs neighbours; 100 full-size episodes take about 10 minutes
+on the 2-core CI machine). Full-size figures are in docs/deformable.md.
 """
 
 import jax
@@ -15,6 +17,13 @@ from rlvlmf_jax import envs
 from rlvlmf_jax.envs import pass_water as pw
 
 N_EPISODES = 50
+MAX_SPEED = 4.0  # m/s: the glass moves at <= 0.5 m/s; sloshing stays well below this
+# two particles closer than this (in spacings) have merged: PBF cannot part them again
+# without the solver's minimum distance (without it, 5-30% of the particles ended in
+# exactly coincident pairs); with it the closest pair seen is ~0.1 spacing
+MERGED = 0.05
+# non-background pixel fraction (the water alone) of a 64 px frame: ~0.02 at 384 particles
+WATER_FRACTION = (0.01, 0.04)
 
 
 def _episodes(task, keys, expert):
@@ -27,17 +36,38 @@ def _episodes(task, keys, expert):
         def body(s, k):
             rand = jax.random.uniform(k, (1,), minval=-1.0, maxval=1.0)
             s2 = task.step(s, jnp.where(use_expert, pw.expert_policy(task, s), rand))
-            ke = 0.5 * jnp.mean(jnp.sum(s2.pipeline_state.v**2, -1))
-            far = jnp.max(jnp.abs(s2.pipeline_state.x))
+            v2 = jnp.sum(s2.pipeline_state.v**2, -1)
             i = s2.info
-            return s2, (s2.obs, i["progress"], i["success"], s2.done, ke, far)
+            return s2, (s2.obs, i["progress"], i["success"], s2.done, 0.5 * jnp.mean(v2),
+                        jnp.sqrt(jnp.max(v2)))
 
         end, out = jax.lax.scan(body, s0, jax.random.split(k_act, task.horizon))
-        names = ("obs", "progress", "success", "done", "ke", "far")
-        return dict(zip(names, out), obs0=s0.obs, first=task.frame_state(s0),
-                    last=task.frame_state(end), n=end.pipeline_state.x.shape[0])
+        names = ("obs", "progress", "success", "done", "ke", "vmax")
+        return dict(zip(names, out), obs0=s0.obs, x0=s0.pipeline_state.x,
+                    x=end.pipeline_state.x, glass=end.pipeline_state.glass,
+                    first=task.frame_state(s0), last=task.frame_state(end))
 
     return jax.device_get(jax.jit(jax.vmap(episode))(keys, expert))
+
+
+def _census(x, glass):
+    """numpy: [B] particles inside the glass's cavity, inside its walls, and outside,
+    from positions [B, N, 3] and glass [B, 4] (floor-centre x, half-sizes, height)."""
+    lx, ly, z = x[..., 0] - glass[:, None, 0], x[..., 1], x[..., 2]
+    ax, ay, h = glass[:, None, 1], glass[:, None, 2], glass[:, None, 3]
+    top = z <= h + pw.WALL
+    box = (np.abs(lx) <= ax + pw.WALL) & (np.abs(ly) <= ay + pw.WALL) & top
+    cavity = (np.abs(lx) < ax) & (np.abs(ly) < ay) & (z >= pw.WALL) & top
+    return cavity.sum(1), (box & ~cavity).sum(1), (~box).sum(1)
+
+
+def _min_pair_distance(x):
+    out = []
+    for xi in x:
+        d = np.linalg.norm(xi[:, None] - xi[None], axis=-1)
+        np.fill_diagonal(d, np.inf)
+        out.append(d.min())
+    return np.array(out)
 
 
 @pytest.fixture(scope="module")
@@ -67,16 +97,37 @@ def test_spec(task):
     assert task.goal.startswith("to move the container, which holds water, to be as close")
 
 
-def test_episode_is_finite_calm_and_conserved(full):
-    for key in ("obs", "progress", "ke"):
+@pytest.mark.parametrize("kwargs, word", [
+    (dict(dims=(4, 4)), "dims"), (dict(dims=(4, 0, 4)), "dims"), (dict(dims=(4, 4.5, 4)), "dims"),
+    (dict(substeps=0), "substeps"), (dict(dt=-0.01), "dt"), (dict(iterations=0), "iterations"),
+])
+def test_bad_arguments_raise_a_one_line_error(kwargs, word):
+    with pytest.raises(ValueError, match=f"^pass-water: {word}") as err:
+        envs.make("pass-water", **kwargs)
+    assert "\n" not in str(err.value)
+
+
+def test_episode_is_finite_and_calm(full):
+    for key in ("obs", "progress", "ke", "vmax", "x"):
         assert np.all(np.isfinite(full[key])), key
-    assert np.all(full["n"] == 384)
-    # in + out fractions account for every particle at every step
-    np.testing.assert_allclose(full["obs"][..., 5] + full["obs"][..., 6], 1.0, atol=1e-6)
-    # no energy blow-up: the glass moves at <= 0.5 m/s, so should the water (on average)
+    # no energy blow-up at any step: the glass moves at <= 0.5 m/s, so does the water
+    # on average, and no droplet is ever flung much faster
     assert full["ke"].max() < 0.5, full["ke"].max()
-    assert full["far"].max() < 2.0  # no particle flies off
+    assert full["vmax"].max() < MAX_SPEED, full["vmax"].max()
+    assert np.abs(full["x"]).max() < 2.0  # no particle flies off
     assert np.all(full["done"][:, :-1] == 0) and np.all(full["done"][:, -1] == 1)
+
+
+def test_every_particle_is_accounted_for(task, full):
+    """Counted from positions in numpy: all 384 are in the glass or out on the table,
+    none inside a wall or under the table, and no two merged into one."""
+    cavity, wall, outside = _census(full["x"], full["glass"])
+    np.testing.assert_array_equal(cavity + outside, 384)
+    np.testing.assert_array_equal(wall, 0)
+    assert full["x"][..., 2].min() >= pw.SPACING / 2 - 1e-6
+    np.testing.assert_allclose(full["obs"][:, -1, 5], cavity / 384, atol=1e-6)  # state agrees
+    gap = _min_pair_distance(full["x"]) / pw.SPACING
+    assert np.all(gap > MERGED), gap
 
 
 def test_progress_against_observation(task, full):
@@ -91,25 +142,39 @@ def test_progress_against_observation(task, full):
     assert np.all(full["obs0"][:, 4] < full["obs0"][:, 3])
 
 
-def test_expert_delivers_and_random_does_not(full, stats):
-    assert full["success"][0, -1] == 1 and full["obs"][0, -1, 6] < 0.02  # 384 particles
+def test_full_size_expert_delivers_and_random_does_not(full):
+    assert full["success"][0, -1] == 1 and full["obs"][0, -1, 6] < 0.02
+    assert full["success"][1, -1] == 0
+
+
+@pytest.mark.slow
+def test_expert_succeeds_and_random_fails_over_50_episodes(stats):
     expert = stats["success"][:N_EPISODES, -1].mean()
     rand = stats["success"][N_EPISODES:, -1].mean()
     assert expert >= 0.9, expert
     assert rand <= 0.1, rand
-    assert np.all(np.isfinite(stats["progress"]))
+    # and every one of the 100 stays physical, with all 64 particles accounted for
+    assert np.all(np.isfinite(stats["x"])) and stats["vmax"].max() < MAX_SPEED
+    cavity, wall, outside = _census(stats["x"], stats["glass"])
+    np.testing.assert_array_equal(cavity + outside, 64)
+    np.testing.assert_array_equal(wall, 0)
+    assert np.all(_min_pair_distance(stats["x"]) > MERGED * pw.SPACING)
 
 
 def test_images_show_water_target_and_motion(task, full):
     frames = jax.tree.map(lambda a, b: np.stack([a, b]), full["first"], full["last"])
-    img = np.asarray(task.render(frames, 64)).astype(np.int32)  # [2 (t), 2 (episode), 64, 64, 3]
-    assert img.shape == (2, 2, 64, 64, 3)
-    water = (img[..., 2] > img[..., 0] + 80) & (img[..., 2] > 120) & (img[..., 1] < 180)
-    red = (img[..., 0] > 150) & (img[..., 1] < 80) & (img[..., 2] < 80)
+    dry = frames.replace(x=np.full_like(frames.x, -1.0))  # the water under the table
+    both = jax.tree.map(lambda a, b: np.stack([a, b]), frames, dry)
+    img = np.asarray(task.render(both, 64)).astype(np.int32)  # [2 (water, dry), 2 (t), 2 (ep), ...]
+    assert img.shape == (2, 2, 2, 64, 64, 3)
+    water = np.abs(img[0] - img[1]).max(-1) > 25  # [t, ep, H, W] non-background pixels
     frac = water.mean(axis=(-1, -2))
-    assert np.all((frac > 0.002) & (frac < 0.1)), frac
+    assert np.all((frac > WATER_FRACTION[0]) & (frac < WATER_FRACTION[1])), frac
+    blue = img[0, ..., 2] > img[0, ..., 0] + 80  # and what differs is the water's blue
+    assert np.all((water & blue).sum(axis=(-1, -2)) > 0.8 * water.sum(axis=(-1, -2)))
+    red = (img[0, ..., 0] > 150) & (img[0, ..., 1] < 80) & (img[0, ..., 2] < 80)
     assert red[0].mean(axis=(-1, -2)).min() > 0.001  # the target circle, before it is covered
-    # the expert carried the water to the right (towards the target at +x)
+    # the picture follows the water: the expert carried it right, towards the target at +x
     cols = np.arange(64)
-    centre = [(water[t, 0] * cols).sum() / max(water[t, 0].sum(), 1) for t in (0, 1)]
+    centre = [(water[t, 0] * cols).sum() / water[t, 0].sum() for t in (0, 1)]
     assert centre[1] > centre[0] + 10, centre
