@@ -21,6 +21,9 @@ seeded, so a run with a scripted teacher is reproducible.
 from __future__ import annotations
 
 import dataclasses
+import heapq
+import threading
+import time
 
 import numpy as np
 
@@ -109,7 +112,8 @@ class GTPreference(BaseOracle):
         pa, pb = _require_progress(pairs, "GTPreference")
         ra = segment_returns(pa, self.noise.gamma)
         rb = segment_returns(pb, self.noise.gamma)
-        labels, reasons = noisy_preferences(ra, rb, self.noise, self._rng)
+        with self._lock:  # one RNG, sessions may come from several threads
+            labels, reasons = noisy_preferences(ra, rb, self.noise, self._rng)
         return LabelBatch(labels, reasons)
 
 
@@ -172,20 +176,25 @@ class SimulatedVLM(BaseOracle):
         gap = np.clip(np.abs(rb - ra) / self.progress_range, 0.0, 1.0)
         n = gap.shape[0]
         truth = np.where(rb > ra, SECOND, FIRST).astype(np.int8)
-        right = self._rng.random(n) < self.profile.correct(gap)
+        with self._lock:  # one RNG, sessions may come from several threads
+            draw_right, draw_unsure = self._rng.random(n), self._rng.random(n)
+        right = draw_right < self.profile.correct(gap)
         labels = np.where(right, truth, 1 - truth).astype(np.int8)
-        unsure = self._rng.random(n) < self.profile.unsure(gap)
+        unsure = draw_unsure < self.profile.unsure(gap)
         labels[unsure] = NO_PREFERENCE
         reasons = tuple(Reason.NO_PREFERENCE if u else Reason.OK for u in unsure)
         return LabelBatch(labels, reasons)
 
 
 class Delayed(BaseOracle):
-    """Another oracle made slow: each pair takes ``latency_s``, ``in_flight`` at a time.
+    """Another oracle made slow: a server answering each pair after ``latency_s``, with
+    ``in_flight`` pairs being answered at once (across sessions, as a VLM endpoint
+    with a concurrency limit would).
 
-    A session of N pairs returns after ``ceil(N / in_flight) * latency_s`` seconds with
-    the inner oracle's labels: the timing of a remote VLM, without one (benchmarks of
-    the asynchronous pipeline; the paper's VLM took seconds a query).
+    Each pair takes the earliest free slot; a session returns when its last pair is
+    done, with the inner oracle's labels. Sessions submitted from several threads
+    share the slots, so a second session overlaps the first one's tail. The timing of
+    a remote VLM, without one (benchmarks of the asynchronous pipeline).
     """
 
     def __init__(self, inner, latency_s: float, in_flight: int = 1):
@@ -193,15 +202,24 @@ class Delayed(BaseOracle):
         if latency_s < 0 or in_flight < 1:
             raise ValueError("latency_s must be >= 0 and in_flight >= 1")
         self.inner, self.latency_s, self.in_flight = inner, float(latency_s), int(in_flight)
+        self._slots = [0.0] * self.in_flight  # monotonic time at which each slot frees up
+        self._slots_lock = threading.Lock()
+        self._inner_lock = threading.Lock()
 
-    def session_seconds(self, n_pairs: int) -> float:
-        return -(-n_pairs // self.in_flight) * self.latency_s
+    def _schedule(self, n_pairs: int) -> float:
+        """Books ``n_pairs`` pairs on the slots; returns when the last one is done."""
+        now, done = time.monotonic(), time.monotonic()
+        with self._slots_lock:
+            for _ in range(n_pairs):
+                start = max(now, heapq.heappop(self._slots))
+                heapq.heappush(self._slots, start + self.latency_s)
+                done = max(done, start + self.latency_s)
+        return done
 
     def label(self, pairs: PairBatch) -> LabelBatch:
-        import time
-
-        deadline = time.monotonic() + self.session_seconds(len(pairs))
-        out = self.inner.label(pairs)
+        deadline = self._schedule(len(pairs))
+        with self._inner_lock:  # scripted teachers keep one RNG
+            out = self.inner.label(pairs)
         time.sleep(max(0.0, deadline - time.monotonic()))
         return out
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures as cf
 import dataclasses
+import threading
 from typing import Any
 
 import jax
@@ -49,7 +50,7 @@ class LabelPipeline:
     """Sends feedback sessions to an oracle and returns their labels in a later chunk."""
 
     def __init__(self, oracle: Oracle, budget: int, queries_per_session: int,
-                 synchronous: bool = False):
+                 synchronous: bool = False, sessions_in_flight: int = 4):
         if budget < 0 or queries_per_session < 1:
             raise ValueError("budget must be >= 0 and queries_per_session >= 1")
         self.oracle = oracle
@@ -58,8 +59,14 @@ class LabelPipeline:
         self.synchronous = synchronous
         self.sent_per_seed = 0  # labels asked for, per seed
         self.reasons: collections.Counter[str] = collections.Counter()
+        self._reasons_lock = threading.Lock()
         self._in_flight: collections.deque[Session] = collections.deque()
-        self._executor = cf.ThreadPoolExecutor(1, thread_name_prefix="labels")
+        # Several sessions may be out at once, so an oracle that is slower than one
+        # session per interval (a VLM at its concurrency limit) works through a queue
+        # instead of a backlog that only one thread drains; labels still come back in
+        # the order they were asked for (see collect).
+        self._executor = cf.ThreadPoolExecutor(max(1, sessions_in_flight),
+                                               thread_name_prefix="labels")
 
     @property
     def remaining(self) -> int:
@@ -94,7 +101,8 @@ class LabelPipeline:
         pairs = PairBatch(a.reshape((-1,) + a.shape[2:]), b.reshape((-1,) + b.shape[2:]),
                           pa.reshape(-1), pb.reshape(-1))
         out = self.oracle.label(pairs.validate())
-        self.reasons.update(out.reasons)
+        with self._reasons_lock:
+            self.reasons.update(out.reasons)
         return np.asarray(out.labels).reshape(seeds, n)
 
     def collect(self) -> list[LabelledPairs]:
