@@ -253,7 +253,8 @@ def _check_config(dims, substeps, dt, iterations) -> None:
     ok_dims = np.ndim(dims) == 1 and len(dims) == 3 and all(is_int(d) and d >= 1 for d in dims)
     problems = [
         (not ok_dims, f"dims must be 3 positive integers (particles along x, y, z), got {dims!r}"),
-        (not (is_int(substeps) and substeps >= 1), f"substeps must be an integer >= 1, got {substeps!r}"),
+        (not (is_int(substeps) and substeps >= 1),
+         f"substeps must be an integer >= 1, got {substeps!r}"),
         (not dt > 0, f"dt must be > 0 s, got {dt!r}"),
         (not (is_int(iterations) and iterations >= 1),
          f"iterations must be an integer >= 1, got {iterations!r}"),

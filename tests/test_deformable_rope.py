@@ -18,6 +18,7 @@ import pytest
 from rlvlmf_jax import envs
 from rlvlmf_jax.envs import rope_straighten as rs
 from rlvlmf_jax.envs.base import FrameState
+from rlvlmf_jax.run import config
 
 N_EPISODES = 50
 CHUNK = 10
@@ -102,10 +103,21 @@ def test_spec(task):
     assert task.horizon == 40
 
 
+
+def test_preset_has_the_papers_feedback_schedule():
+    """configs/rope-straighten.toml: M / K / N = 100 / 5000 / 12000 with the ResNet-18 reward."""
+    run = config.resolve("rope-straighten", reward="learned")  # validated, sessions on chunk ends
+    assert run.preset == "rope-straighten"
+    p = run.pebble
+    assert (p.queries_per_session, p.session_every, p.budget) == (100, 5000, 12000)
+    assert p.network == "resnet18"
+
+
 @pytest.mark.parametrize("kwargs, word", [
     (dict(n_links=2), "n_links"), (dict(length=0.0), "length"), (dict(radius=0.5), "radius"),
     (dict(stiffness=-1.0), "stiffness"), (dict(damping=-1.0), "damping"),
-    (dict(curl=(0.5, 0.1)), "curl"), (dict(curl=0.3), "curl"), (dict(bend_noise=-0.1), "bend_noise"),
+    (dict(curl=(0.5, 0.1)), "curl"), (dict(curl=0.3), "curl"),
+    (dict(bend_noise=-0.1), "bend_noise"),
 ])
 def test_bad_arguments_raise_a_one_line_error(kwargs, word):
     with pytest.raises(ValueError, match=f"^rope-straighten: {word}") as err:

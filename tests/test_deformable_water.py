@@ -15,6 +15,7 @@ import pytest
 
 from rlvlmf_jax import envs
 from rlvlmf_jax.envs import pass_water as pw
+from rlvlmf_jax.run import config
 
 N_EPISODES = 50
 MAX_SPEED = 4.0  # m/s: the glass moves at <= 0.5 m/s; sloshing stays well below this
@@ -95,6 +96,16 @@ def test_spec(task):
     assert task.action_size == 1
     assert task.horizon == 75
     assert task.goal.startswith("to move the container, which holds water, to be as close")
+
+
+
+def test_preset_has_the_papers_feedback_schedule():
+    """configs/pass-water.toml: M / K / N = 100 / 5000 / 12000 with the ResNet-18 reward."""
+    run = config.resolve("pass-water", reward="learned")  # validated, sessions on chunk ends
+    assert run.preset == "pass-water"
+    p = run.pebble
+    assert (p.queries_per_session, p.session_every, p.budget) == (100, 5000, 12000)
+    assert p.network == "resnet18"
 
 
 @pytest.mark.parametrize("kwargs, word", [
