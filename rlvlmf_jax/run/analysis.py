@@ -34,7 +34,15 @@ def label_table(prefs: Any) -> dict[str, np.ndarray]:
     label = np.atleast_2d(prefs.label)
     p0, p1 = np.atleast_2d(prefs.progress_0), np.atleast_2d(prefs.progress_1)
     take = lambda x: np.concatenate([row[:n] for row, n in zip(x, counts)])  # noqa: E731
-    return {"label": take(label), "progress_0": take(p0), "progress_1": take(p1)}
+    out = {"progress_0": take(p0), "progress_1": take(p1)}
+    if label.shape[-1] == 2 and label.ndim == p0.ndim + 1:  # VLM-Score: two scores a pair
+        from rlvlmf_jax.pebble.scores import as_preferences
+
+        out["scores"] = take(label)
+        out["label"] = as_preferences(out["scores"])  # the preference the scores imply
+    else:
+        out["label"] = take(label)
+    return out
 
 
 def accuracy_by_gap(table: dict[str, np.ndarray], bins: int = BINS,
@@ -148,8 +156,9 @@ def write_analysis(run_dir: Path, algo: Any, state: Any, key: jax.Array,
 
     params = jax.tree.map(lambda x: x[0], state.seeds.reward_params)
     frames, policy = trajectory(algo.task, jax.random.fold_in(key, _TRAJECTORY_TAG))
-    along = {"reward": np.asarray(algo.program.frame_reward(params, frames)),
-             "progress": np.asarray(algo.program.progress(frames)), "policy": policy}
+    score = jax.jit(lambda p, f: (algo.program.frame_reward(p, f), algo.program.progress(f)))
+    reward, progress = jax.device_get(score(params, frames))
+    along = {"reward": np.asarray(reward), "progress": np.asarray(progress), "policy": policy}
     along["spearman"] = rwd.spearman(along["reward"], along["progress"])
     reward, progress = jax.device_get(algo.alignment(state, key))
     scatter = {"reward": reward[0], "progress": progress[0],

@@ -1,0 +1,100 @@
+"""``rlvlmf train --reward learned``: RL-VLM-F end to end from the command line on
+CartPole, its run directory and figures, and an exact resume.
+
+The end-to-end test is the issue's criterion: with the perfect GT teacher and the
+``cartpole_cpu`` preset (10,000 steps per seed, 400 labels), the deterministic policy
+balances the pole -- success in >= 80% of 10 evaluation episodes -- on a 2-core CPU
+in well under 10 minutes.
+"""
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from rlvlmf_jax.cli import main
+from rlvlmf_jax.run import config as cfg
+from rlvlmf_jax.run.learned import train_learned
+from rlvlmf_jax.run.logger import read
+
+SUCCESS = 0.8  # of 10 deterministic evaluation episodes
+
+
+@pytest.mark.slow
+def test_rlvlmf_cartpole_from_the_cli_balances_the_pole(tmp_path, capsys):
+    run = tmp_path / "run"
+    code = main(["train", "cartpole", "--reward", "learned", "--oracle", "gt",
+                 "--config", "cartpole_cpu", "--out", str(run), "oracle.synchronous=true",
+                 "log.progress=false"])
+    assert code == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["eval/success_rate"]["mean"] >= SUCCESS, summary
+    assert summary["labels/sent_per_seed"] == 400  # the budget, spent exactly
+    assert summary["analysis/label_accuracy"] == 1.0  # a perfect teacher
+    assert summary["analysis/spearman_replay"] > 0.5
+    for name in ("config.json", "metrics.jsonl", "label_accuracy.png", "reward_alignment.png",
+                 "labels.npz", "alignment.npz"):
+        assert (run / name).is_file(), name
+    records = read(run / "metrics.jsonl")
+    learned = [r for r in records if "reward/spearman_gt" in r]
+    assert len(learned) == 8  # a session every 1000 steps from 2000 to 9000
+    assert all(r["labels/accuracy"] == 1.0 for r in learned)
+    assert max(r["labels/count"] for r in learned) == 400
+    assert learned[-1]["reward/train_acc"] > 0.9 and learned[-1]["reward/n_labels"] == 400
+    stored = np.load(run / "labels.npz")
+    assert stored["label"].shape == (400,) and stored["bin_count"].sum() == 400
+    out = capsys.readouterr().out
+    assert "label accuracy vs GT: 1.000" in out
+    # the learned run's checkpoint evaluates like any other run
+    assert main(["eval", str(run), "--no-gif"]) == 0
+
+
+def _toy(tmp_path_factory, name, **log):
+    """tests/test_pebble_loop.py's toy schedule (the same compiled programs, so the
+    persistent compilation cache serves both)."""
+    overrides = {
+        "steps": 1200, "seeds": 1, "oracle.kind": "gt", "oracle.synchronous": True,
+        "sac.actor_hidden": "32,32", "sac.critic_hidden": "32,32", "sac.batch_size": 64,
+        "sac.actor_lr": 3e-4, "sac.critic_lr": 3e-4,
+        "train.num_envs": 4, "train.updates_per_step": 0.25, "train.learning_starts": 200,
+        "train.buffer_capacity": 2000, "train.chunk_steps": 200,
+        "pebble.unsup_steps": 200, "pebble.session_every": 400,
+        "pebble.queries_per_session": 48, "pebble.budget": 96, "pebble.image_size": 48,
+        "pebble.oracle_image_size": 16, "pebble.reference_size": 256,
+        "pebble.relabel_chunk": 500, "pebble.reward_epochs": 30, "pebble.reward_lr": 1e-3,
+        "eval.episodes": 2, "eval.every": 0, "log.progress": False,
+        "log.tensorboard": False, "log.checkpoint_every": 400, **log,
+    }
+    config = cfg.resolve("cartpole", "learned", None, overrides)
+    return config, tmp_path_factory.mktemp(name)
+
+
+@pytest.mark.slow
+def test_learned_run_resumes_exactly(tmp_path_factory):
+    """Stopped after 3 chunks (checkpoint at 400 steps, labels of the 400-step session
+    learned before it) and resumed: the same parameters, reward model and labels as
+    the run that was never stopped."""
+    config, whole_dir = _toy(tmp_path_factory, "whole")
+    whole = train_learned(config, whole_dir / "run")
+    _, part_dir = _toy(tmp_path_factory, "part")
+    stopped = train_learned(config, part_dir / "run", max_chunks=3)
+    assert stopped.env_steps == 600 and not (part_dir / "run" / "summary.json").exists()
+    resumed = train_learned(config, part_dir / "run", resume=True)
+    assert resumed.env_steps == 1200
+
+    a, b = jax.device_get(whole.state), jax.device_get(resumed.state)
+    for name in ("actor_params", "critic_params", "log_alpha"):
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6),
+                     getattr(a.seeds.sac, name), getattr(b.seeds.sac, name))
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6),
+                 a.seeds.reward_params.reward.params, b.seeds.reward_params.reward.params)
+    np.testing.assert_array_equal(a.seeds.reward_params.prefs.label,
+                                  b.seeds.reward_params.prefs.label)
+    assert np.all(np.asarray(b.seeds.reward_params.prefs.count) == 96)
+    for key in whole.final_eval:
+        np.testing.assert_allclose(whole.final_eval[key], resumed.final_eval[key], rtol=1e-5)
+    steps = [r["step"] for r in read(part_dir / "run" / "metrics.jsonl") if "time/wall_s" in r]
+    assert steps == sorted(set(steps))  # the resumed log reads as one run
+    assert dataclasses.asdict(cfg.load(part_dir / "run" / "config.json")) == dataclasses.asdict(config)

@@ -1,0 +1,153 @@
+"""The learned-reward run's configuration: teacher choice, schedule checks, slow oracles,
+overlapping label sessions, and the label-accuracy table behind the paper's figure."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from rlvlmf_jax.oracle.base import EQUAL, FIRST, NO_PREFERENCE, SECOND, PairBatch
+from rlvlmf_jax.oracle.teachers import Delayed, GTPreference, SimulatedVLM
+from rlvlmf_jax.pebble.labelling import LabelPipeline
+from rlvlmf_jax.run import analysis
+from rlvlmf_jax.run import config as cfg
+from rlvlmf_jax.run.teacher import TeacherConfig, make_teacher
+
+
+class _Task:
+    goal = "to balance the brown pole on the black cart to be upright"
+    progress_range = 2.0
+
+
+def _pairs(n, pa=0.0, pb=1.0):
+    im = np.zeros((n, 8, 8, 3), np.uint8)
+    return PairBatch(im, im + 1, np.full(n, pa), np.full(n, pb))
+
+
+def test_learned_preset_resolves_with_every_section():
+    c = cfg.resolve("cartpole", "learned", "cartpole_cpu")
+    assert c.reward == "learned"
+    assert c.pebble.budget == 400 and c.pebble.session_every == 1000
+    assert c.oracle.kind == "simulated-vlm"
+    paper = cfg.resolve("cartpole", "learned")  # configs/cartpole.toml: the paper's schedule
+    assert (paper.pebble.queries_per_session, paper.pebble.session_every,
+            paper.pebble.budget) == (50, 5000, 10000)
+
+
+@pytest.mark.parametrize("override, words", [
+    ({"pebble.session_every": "1500"}, "multiple of train.chunk_steps"),
+    ({"oracle.kind": "psychic"}, "oracle.kind must be one of"),
+    ({"oracle.epsilon": "2"}, "oracle.epsilon"),
+    ({"oracle.colour": "red"}, "unknown config key 'oracle.colour'"),
+    ({"pebble.query_method": "vibes"}, "pebble.query_method"),
+])
+def test_bad_learned_settings_are_one_line_errors(override, words):
+    with pytest.raises(cfg.ConfigError) as err:
+        cfg.resolve("cartpole", "learned", "cartpole_cpu", override)
+    assert words in str(err.value) and "\n" not in str(err.value)
+
+
+def test_gt_teacher_gets_its_noise_model():
+    oracle = make_teacher(TeacherConfig(kind="gt", epsilon=1.0), _Task(), None)
+    assert isinstance(oracle, GTPreference)
+    out = oracle.label(_pairs(20))  # the second image is better; epsilon = 1 flips all
+    assert np.all(out.labels == FIRST)
+    exact = make_teacher(TeacherConfig(kind="gt"), _Task(), None)
+    assert np.all(exact.label(_pairs(20)).labels == SECOND)
+    equal = make_teacher(TeacherConfig(kind="gt", equal_threshold=0.5), _Task(), None)
+    assert np.all(equal.label(_pairs(5, 0.0, 0.1)).labels == EQUAL)
+
+
+def test_simulated_vlm_uses_the_tasks_progress_range():
+    oracle = make_teacher(TeacherConfig(kind="simulated-vlm"), _Task(), None)
+    assert isinstance(oracle, SimulatedVLM) and oracle.progress_range == 2.0
+    # a gap of the whole range: mostly answered, mostly right (the paper's trend)
+    labels = oracle.label(_pairs(2000, 0.0, 2.0)).labels
+    assert np.mean(labels == SECOND) > 0.85 and np.mean(labels == NO_PREFERENCE) < 0.1
+
+
+def test_mock_vlm_teacher_labels_over_http(tmp_path):
+    oracle = make_teacher(TeacherConfig(kind="mock-vlm", mock_rule="second"), _Task(), tmp_path)
+    try:
+        out = oracle.label(_pairs(3))
+    finally:
+        oracle.close()
+    assert list(out.labels) == [SECOND] * 3
+    assert (tmp_path / "labels.sqlite").is_file()  # paid answers are cached in the run dir
+
+
+def test_vlm_teacher_without_its_key_is_a_clear_error(monkeypatch):
+    from rlvlmf_jax.oracle.config import OracleConfigError
+
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    with pytest.raises(OracleConfigError, match="OPENAI_API_KEY"):
+        make_teacher(TeacherConfig(kind="vlm", backend="openai"), _Task(), None)
+
+
+def test_delayed_oracle_models_a_server_with_a_concurrency_limit():
+    latency = 0.15
+    slow = Delayed(GTPreference(), latency, in_flight=4)
+    t0 = time.monotonic()
+    out = slow.label(_pairs(10))  # 10 pairs on 4 slots: 3 rounds
+    elapsed = time.monotonic() - t0
+    assert np.all(out.labels == SECOND)
+    assert 3 * latency - 0.01 <= elapsed < 3 * latency + 0.2
+    # two sessions of 4 at once share the 4 slots: 2 rounds in all, not 1 and not 4
+    t0 = time.monotonic()
+    threads = [threading.Thread(target=slow.label, args=(_pairs(4),)) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert 2 * latency - 0.01 <= time.monotonic() - t0 < 2 * latency + 0.2
+
+
+class _Scripted:
+    """Answers session i after delays[i] seconds (a later session may finish first)."""
+
+    def __init__(self, delays):
+        self.delays, self.calls = list(delays), 0
+        self.lock = threading.Lock()
+
+    def label(self, pairs):
+        with self.lock:
+            delay, self.calls = self.delays[self.calls], self.calls + 1
+        time.sleep(delay)
+        return GTPreference().label(pairs)
+
+    def close(self):
+        pass
+
+
+def _send(pipe, n_seeds=1, m=3, value=0.0):
+    frames = {"x": np.full((n_seeds, m, 1), value, np.float32)}
+    im = np.zeros((n_seeds, m, 4, 4, 3), np.uint8)
+    return pipe.send(frames, frames, im, im, np.zeros((n_seeds, m)), np.ones((n_seeds, m)))
+
+
+def test_sessions_overlap_but_come_back_in_order():
+    pipe = LabelPipeline(_Scripted([0.3, 0.0]), budget=100, queries_per_session=3)
+    try:
+        _send(pipe, value=1.0)
+        _send(pipe, value=2.0)
+        time.sleep(0.1)  # the second session is done, the first is not
+        assert pipe.collect() == []  # a later session never overtakes
+        first, second = pipe.drain()
+        assert first.frames_0["x"][0, 0, 0] == 1.0 and second.frames_0["x"][0, 0, 0] == 2.0
+        assert pipe.sent_per_seed == 6
+    finally:
+        pipe.close()
+
+
+def test_label_accuracy_by_gap_matches_a_hand_count():
+    table = {  # gaps 0.05, 0.05, 0.15, 0.95, 0.95 over a range of 1
+        "label": np.array([1.0, -1.0, 0.0, 1.0, 0.5]),
+        "progress_0": np.array([0.0, 0.0, 0.0, 0.0, 0.0]),
+        "progress_1": np.array([0.05, 0.05, 0.15, 0.95, 0.95]),
+    }
+    acc = analysis.accuracy_by_gap(table, bins=10, progress_range=1.0)
+    np.testing.assert_array_equal(acc["count"], [2, 1, 0, 0, 0, 0, 0, 0, 0, 2])
+    np.testing.assert_allclose(acc["correct"][[0, 1, 9]], [0.5, 0.0, 0.5])
+    np.testing.assert_allclose(acc["incorrect"][[0, 1, 9]], [0.0, 1.0, 0.0])
+    np.testing.assert_allclose(acc["no_preference"][[0, 1, 9]], [0.5, 0.0, 0.5])
