@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "rlvlmf_jax.run.commands",  # tasks, render
     "rlvlmf_jax.run.train_commands",  # train, eval
     "rlvlmf_jax.oracle.commands",  # label, mock-vlm
+    "rlvlmf_jax.run.sweep_commands",  # sweep
 )
 
 

@@ -12,6 +12,8 @@ as the VLM clients, so a run switches teacher with one flag:
 * :class:`SimulatedVLM` -- a stand-in for a real VLM with the error profile the paper
   measured (its label-accuracy figure): the further apart two images are in task
   progress, the more often it answers, and the more often it is right.
+* :class:`SimulatedScore` -- the VLM-Score baseline's offline teacher: a noisy 0-1
+  score per image from its progress (``score(images, progress)``).
 
 Progress arrives per frame in the :class:`PairBatch` (``[N]`` for single images, the
 paper's setting, or ``[N, H]`` for segments of H frames). Teachers are numpy-only and
@@ -28,7 +30,7 @@ import time
 import numpy as np
 
 from rlvlmf_jax.oracle.base import (EQUAL, FIRST, NO_PREFERENCE, SECOND, BaseOracle, LabelBatch,
-                                    PairBatch, Reason)
+                                    PairBatch, Reason, ScoreBatch)
 
 
 def segment_returns(progress: np.ndarray, gamma: float = 1.0) -> np.ndarray:
@@ -184,6 +186,49 @@ class SimulatedVLM(BaseOracle):
         labels[unsure] = NO_PREFERENCE
         reasons = tuple(Reason.NO_PREFERENCE if u else Reason.OK for u in unsure)
         return LabelBatch(labels, reasons)
+
+
+class SimulatedScore(BaseOracle):
+    """The VLM-Score baseline's offline teacher: a score in [0, 1] per image.
+
+    ``score = clip(progress / progress_range + N(0, noise^2), 0, 1)``, and no score
+    (NaN) with probability ``unsure``. ``noise=0, unsure=0`` is the perfect score
+    teacher (GT progress rescaled). The defaults are a stand-in, not a measurement:
+    the paper reports that absolute VLM scores are noisy and poorly calibrated
+    (which is why RL-VLM-F asks for comparisons), and nothing here claims a value
+    for a real VLM. Scores are absolute, so the task's progress is assumed to start
+    at 0 (true of every task here).
+    """
+
+    def __init__(self, progress_range: float = 1.0, noise: float = 0.2, unsure: float = 0.1,
+                 seed: int = 0):
+        super().__init__()
+        if not progress_range > 0 or noise < 0 or not 0 <= unsure <= 1:
+            raise ValueError("progress_range must be > 0, noise >= 0, unsure in [0, 1]")
+        self.progress_range, self.noise, self.unsure = float(progress_range), noise, unsure
+        self._rng = np.random.default_rng(seed)
+
+    def score(self, images: np.ndarray, progress: np.ndarray | None = None) -> ScoreBatch:
+        if progress is None:
+            raise ValueError("SimulatedScore needs the ground-truth progress of every image")
+        p = np.asarray(progress, np.float64).reshape(len(images), -1)[:, -1]  # last frame
+        with self._lock:  # one RNG, sessions may come from several threads
+            noise, draw = self._rng.normal(size=p.shape), self._rng.random(p.shape)
+        scores = np.clip(p / self.progress_range + self.noise * noise, 0.0, 1.0)
+        unsure = draw < self.unsure
+        scores[unsure] = np.nan
+        reasons = tuple(Reason.NO_PREFERENCE if u else Reason.OK for u in unsure)
+        return ScoreBatch(scores.astype(np.float32), reasons)
+
+    def label(self, pairs: PairBatch) -> LabelBatch:
+        """Preferences implied by two scores (for tools that only call ``label``)."""
+        a = self.score(pairs.images_a, pairs.progress_a).scores
+        b = self.score(pairs.images_b, pairs.progress_b).scores
+        labels = np.where(b > a, SECOND, FIRST).astype(np.int8)
+        missing = ~np.isfinite(a) | ~np.isfinite(b) | (a == b)
+        labels[missing] = NO_PREFERENCE
+        return LabelBatch(labels, tuple(Reason.NO_PREFERENCE if m else Reason.OK
+                                        for m in missing))
 
 
 class Delayed(BaseOracle):

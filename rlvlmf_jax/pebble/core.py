@@ -39,6 +39,9 @@ from rlvlmf_jax.sac import learner, replay
 from rlvlmf_jax.sac.training import SeedState, TrainConfig, TrainState
 
 
+FEEDBACK = ("preference", "score")
+
+
 @dataclasses.dataclass(frozen=True)
 class PebbleConfig:
     """RL-VLM-F / PEBBLE settings (defaults: the paper's CartPole schedule)."""
@@ -82,6 +85,9 @@ class PebbleConfig:
     """Stored observations the k-NN reward compares against."""
     relabel_chunk: int = 1024
     """Frames rendered and scored at a time when relabelling the replay."""
+    feedback: str = "preference"
+    """preference (RL-VLM-F: which of two images is better, Bradley-Terry) or score
+    (the VLM-Score baseline: a 0-1 score per image, MSE; see pebble.scores)."""
 
     def validate(self) -> None:
         if self.query_method not in queries.QUERY_METHODS:
@@ -92,6 +98,9 @@ class PebbleConfig:
                      "reference_size", "relabel_chunk", "window_episodes", "pool_multiplier"):
             if getattr(self, name) < 1:
                 raise ValueError(f"pebble.{name} must be >= 1, got {getattr(self, name)}")
+        if self.feedback not in FEEDBACK:
+            raise ValueError(f"pebble.feedback must be one of {', '.join(FEEDBACK)}, "
+                             f"got {self.feedback!r}")
         if self.budget < 0 or self.unsup_steps < 0:
             raise ValueError("pebble.budget and pebble.unsup_steps must be >= 0")
 

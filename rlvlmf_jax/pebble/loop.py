@@ -33,6 +33,7 @@ from rlvlmf_jax import reward as rwd
 from rlvlmf_jax.oracle.base import Oracle
 from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram, check_schedule
 from rlvlmf_jax.pebble.labelling import LabelPipeline
+from rlvlmf_jax.pebble.scores import ScorePipeline, ScoreProgram
 from rlvlmf_jax.sac.config import SACConfig
 from rlvlmf_jax.sac.training import Trainer, TrainConfig, TrainState
 
@@ -73,7 +74,8 @@ class RLVLMF:
         pebble.validate()
         check_schedule(train, pebble)
         self.task, self.train_config, self.config = task, train, pebble
-        self.program = PebbleProgram(task, pebble, train.buffer_capacity, train.num_envs)
+        program = ScoreProgram if pebble.feedback == "score" else PebbleProgram
+        self.program = program(task, pebble, train.buffer_capacity, train.num_envs)
         init = self.program.reward_init
         self.pretrainer = Trainer(task, sac, train, self.program.intrinsic_reward, init)
         self.trainer = Trainer(task, sac, train, self.program.learned_reward, init)
@@ -94,7 +96,8 @@ class RLVLMF:
     def pipeline(self, oracle: Oracle, synchronous: bool = False,
                  progress: LoopProgress | None = None) -> LabelPipeline:
         c = self.config
-        pipe = LabelPipeline(oracle, c.budget, c.queries_per_session, synchronous)
+        kind = ScorePipeline if c.feedback == "score" else LabelPipeline
+        pipe = kind(oracle, c.budget, c.queries_per_session, synchronous)
         if progress is not None:
             pipe.sent_per_seed = progress.labels_sent  # a resumed run's spent budget
         return pipe

@@ -26,6 +26,7 @@ import numpy as np
 from rlvlmf_jax.pebble.loop import RLVLMF, LoopProgress, progress_bar_for
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop as gt_loop
+from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
 from rlvlmf_jax.run.logger import MetricsLogger, summarize
 from rlvlmf_jax.run.teacher import make_teacher
@@ -65,10 +66,11 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
         progress = LoopProgress.from_dict(meta["loop"])
     else:
         state, progress = algo.init(key, config.seeds)
+    state = sharding.shard_seeds(state, config.seeds)  # over every device; none on one
     logger = MetricsLogger(run_dir, config.log.tensorboard,
                            resume_step=progress.env_steps if resume else None)
     oracle = oracle if oracle is not None else make_teacher(config.oracle, algo.task, run_dir,
-                                                            config.seed)
+                                                            config.seed, config.pebble.feedback)
     pipeline = algo.pipeline(oracle, config.oracle.synchronous, progress)
     bar = progress_bar_for(config.steps, config.log.progress, progress.env_steps,
                            f"{config.task} learned/{config.oracle.kind} x{config.seeds}")

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 
 from rlvlmf_jax.run import config as cfg
+from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
 from rlvlmf_jax.run.logger import MetricsLogger, summarize
 from rlvlmf_jax.sac.rollout import REWARD_SOURCES
@@ -84,6 +85,7 @@ def _about(trainer: Trainer) -> dict[str, Any]:
     return {
         "task": describe() if describe else {},
         "device": jax.devices()[0].device_kind,
+        "devices": jax.device_count(),
         "jax": jax.__version__,
         "argv": sys.argv,
     }
@@ -130,6 +132,7 @@ def train(
         state, _ = ckpt.restore(start, abstract_state(trainer, config))
     else:
         state = trainer.init(jax.random.PRNGKey(config.seed), config.seeds)
+    state = sharding.shard_seeds(state, config.seeds)  # over every device; none on one
     env_steps = int(state.env_steps)
     logger = MetricsLogger(run_dir, config.log.tensorboard, resume_step=env_steps if resume else None)
 

@@ -69,6 +69,10 @@ class TeacherConfig:
     cache: str = ""
     """vlm/mock-vlm: SQLite label cache (empty: RUN_DIR/labels.sqlite); a rerun or a
     resumed run never pays for the same pair twice."""
+    score_noise: float = 0.2
+    """pebble.feedback=score with simulated-vlm: std of the noise on each 0-1 score."""
+    score_unsure: float = 0.1
+    """pebble.feedback=score with simulated-vlm: share of images given no score."""
     mock_rule: str = "random"
     """mock-vlm: the mock server's verdict rule (first, second, none, brighter, darker,
     random)."""
@@ -80,6 +84,8 @@ class TeacherConfig:
             raise ValueError("oracle.latency_s must be >= 0 and oracle.in_flight >= 1")
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"oracle.epsilon must be in [0, 1], got {self.epsilon}")
+        if self.score_noise < 0 or not 0.0 <= self.score_unsure <= 1.0:
+            raise ValueError("oracle.score_noise must be >= 0 and oracle.score_unsure in [0, 1]")
         if self.progress_range < 0:
             raise ValueError("oracle.progress_range must be >= 0")
         if self.prompt not in ("two_stage", "single_stage"):
@@ -108,10 +114,17 @@ class _MockOracle:
             self._server.stop()
 
 
-def make_teacher(config: TeacherConfig, task: Any, run_dir: Path | None, seed: int = 0):
-    """The oracle ``config`` describes, for ``task`` (goal text, progress range)."""
+def make_teacher(config: TeacherConfig, task: Any, run_dir: Path | None, seed: int = 0,
+                 feedback: str = "preference"):
+    """The oracle ``config`` describes, for ``task`` (goal text, progress range).
+
+    ``feedback="score"`` (the VLM-Score baseline) gives an oracle with ``score(images,
+    progress)``: gt and simulated-vlm become :class:`SimulatedScore` (noise-free for gt),
+    mock-vlm and vlm the VLM client with the score prompt."""
     from rlvlmf_jax.oracle import teachers
 
+    if feedback == "score":
+        return _score_teacher(config, task, run_dir, seed)
     if config.kind == "gt":
         noise = teachers.NoiseModel(beta=config.beta, gamma=config.gamma, epsilon=config.epsilon,
                                     skip_threshold=config.skip_threshold,
@@ -127,12 +140,27 @@ def make_teacher(config: TeacherConfig, task: Any, run_dir: Path | None, seed: i
     return oracle
 
 
-def _vlm_teacher(config: TeacherConfig, task: Any, run_dir: Path | None):
+def _score_teacher(config: TeacherConfig, task: Any, run_dir: Path | None, seed: int):
+    from rlvlmf_jax.oracle import teachers
+
+    if config.latency_s > 0:
+        raise ValueError("oracle.latency_s is not supported with pebble.feedback=score")
+    if config.kind in ("mock-vlm", "vlm"):
+        return _vlm_teacher(config, task, run_dir, prompt="score")
+    span = config.progress_range or float(getattr(task, "progress_range", 1.0))
+    noisy = config.kind == "simulated-vlm"
+    return teachers.SimulatedScore(span, noise=config.score_noise if noisy else 0.0,
+                                   unsure=config.score_unsure if noisy else 0.0,
+                                   seed=config.seed + seed)
+
+
+def _vlm_teacher(config: TeacherConfig, task: Any, run_dir: Path | None,
+                 prompt: str | None = None):
     from rlvlmf_jax.oracle import config as oc
     from rlvlmf_jax.oracle.vlm import VLMOracle
 
     cache = config.cache or (str(run_dir / "labels.sqlite") if run_dir is not None else None)
-    settings = dict(prompt=config.prompt, max_in_flight=config.in_flight, cache_path=cache)
+    settings = dict(prompt=prompt or config.prompt, max_in_flight=config.in_flight, cache_path=cache)
     if config.kind == "mock-vlm":
         from rlvlmf_jax.oracle.mock_server import MockConfig, MockVLMServer
 

@@ -143,7 +143,8 @@ class Trainer:
         """The chunk compiled (ahead of time, once per state shape) for ``state``;
         call it as ``state, metrics = compiled(state)`` (``state`` is donated)."""
         leaves, treedef = jax.tree.flatten(state)
-        key = (treedef, tuple((x.shape, str(x.dtype)) for x in leaves))
+        key = (treedef, tuple((x.shape, str(x.dtype), getattr(x, "sharding", None))
+                              for x in leaves))  # a sharded state compiles its own
         if key not in self._compiled:
             self._compiled[key] = self._chunk_jit.lower(state).compile()
         return self._compiled[key]

@@ -1,0 +1,105 @@
+"""Seeds spread over every device with JAX's own sharding: one code path for 1 or 8 GPUs.
+
+A training state's ``seeds`` leaves all carry the seed axis first (``[S, ...]``) and
+every seed is an independent run, so sharding that axis over a one-axis device mesh
+(``Mesh(devices, ("seed",))``, ``NamedSharding(mesh, P("seed"))``) splits the work
+with no communication at all: XLA's partitioner keeps each seed's chunk on its device,
+and the programs compiled for the sharded state are the same ones a single device
+runs, partitioned. The run-wide counters (``env_steps``, ``chunks``) are replicated.
+
+:func:`shard_seeds` is called where a run's state is created or restored
+(:mod:`rlvlmf_jax.run.loop`, :mod:`rlvlmf_jax.run.learned`). It does nothing on one
+device. When the seeds do not divide over the devices it falls back to a smaller
+mesh (the largest device count that divides them) and says so on stderr, unless
+``RLVLMF_SHARDING=strict``, which makes that a one-line error. ``RLVLMF_SHARDING=off``
+keeps everything on the default device (tests compare both).
+
+Several hosts: set ``RLVLMF_DISTRIBUTED=1`` (or pass ``--distributed``) and
+:func:`maybe_initialize_distributed` calls ``jax.distributed.initialize()`` before
+the first computation, which reads the cluster from the environment (SLURM, Open MPI,
+or ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``); the mesh
+then spans every process's devices. Multi-host runs are untested here (no cluster).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from rlvlmf_jax.errors import UsageError
+
+AXIS = "seed"
+ENV_MODE = "RLVLMF_SHARDING"  # auto (default) | strict | off
+ENV_DISTRIBUTED = "RLVLMF_DISTRIBUTED"
+
+
+def maybe_initialize_distributed(enabled: bool | None = None) -> bool:
+    """``jax.distributed.initialize()`` when asked (argument or ``RLVLMF_DISTRIBUTED``);
+    returns whether it ran. Must come before anything touches a device."""
+    if enabled is None:
+        enabled = os.environ.get(ENV_DISTRIBUTED, "").lower() in ("1", "true", "yes", "on")
+    if not enabled:
+        return False
+    if not jax.distributed.is_initialized():
+        jax.distributed.initialize()
+    return True
+
+
+def mode() -> str:
+    value = os.environ.get(ENV_MODE, "auto").lower() or "auto"
+    if value not in ("auto", "strict", "off"):
+        raise UsageError(f"{ENV_MODE} must be auto, strict or off, got {value!r}")
+    return value
+
+
+def seed_devices(seeds: int, devices: list | None = None, log=None) -> list:
+    """The devices the seed axis is split over ([] means: leave the state alone)."""
+    devices = list(jax.devices() if devices is None else devices)
+    how = mode()
+    if how == "off" or len(devices) <= 1 or seeds <= 1:
+        return []
+    if seeds % len(devices) == 0:
+        return devices
+    if how == "strict":
+        raise UsageError(f"{seeds} seeds do not divide over {len(devices)} devices "
+                         f"(use a multiple of {len(devices)}, or unset {ENV_MODE}=strict)")
+    used = max(n for n in range(1, len(devices) + 1) if seeds % n == 0)
+    (log or _stderr)(f"sharding: {seeds} seeds do not divide over {len(devices)} devices; "
+                     f"using {used}" + (" (no sharding)" if used == 1 else ""))
+    return devices[:used] if used > 1 else []
+
+
+def seed_mesh(devices: list) -> Mesh:
+    return Mesh(np.asarray(devices), (AXIS,))
+
+
+def state_shardings(state: Any, mesh: Mesh) -> Any:
+    """``P("seed")`` for every leaf under ``state.seeds``, replicated for the rest."""
+    split, whole = NamedSharding(mesh, PartitionSpec(AXIS)), NamedSharding(mesh, PartitionSpec())
+    per_seed = jax.tree.map(lambda _: split, state.seeds)
+    rest = jax.tree.map(lambda _: whole, state.replace(seeds=None))
+    return rest.replace(seeds=per_seed)
+
+
+def shard_seeds(state: Any, seeds: int, devices: list | None = None, log=None) -> Any:
+    """``state`` with its seed axis sharded over the devices (unchanged on one)."""
+    chosen = seed_devices(seeds, devices, log)
+    if not chosen:
+        return state
+    return jax.device_put(state, state_shardings(state, seed_mesh(chosen)))
+
+
+def describe(state: Any) -> str:
+    """Where the seeds live, for logs: ``"4 x cpu"`` or ``"1 x NVIDIA H100 80GB HBM3"``."""
+    leaf = jax.tree.leaves(state.seeds)[0]
+    devices = sorted(leaf.sharding.device_set, key=lambda d: d.id)
+    return f"{len(devices)} x {devices[0].device_kind}"
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr)

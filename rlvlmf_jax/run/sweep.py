@@ -1,0 +1,247 @@
+"""``rlvlmf sweep SWEEP.toml``: the paper's experiments, tasks x methods x seeds, one command.
+
+A sweep file names tasks, methods and a seed count; every (task, method) becomes one
+run of :func:`rlvlmf_jax.run.loop.train` with all its seeds vmapped in one program
+(and sharded over every device, :mod:`rlvlmf_jax.run.sharding`). Runs go one after
+another; nothing is hand-scheduled. Then :mod:`rlvlmf_jax.run.sweep_report` turns the
+run directories into the figures and tables.
+
+Sweep file (``configs/sweeps/*.toml``)::
+
+    tasks = ["cartpole", "drawer-open"]
+    methods = ["rlvlmf-simulated", "gt-preference", "vlm-score", "gt-dense", ...]
+    seeds = 5                      # per run, vmapped
+    seed = 0
+    [presets]                      # run preset per task (default: the task's own)
+    drawer-open = "metaworld"
+    [overrides]                    # every run
+    "log.progress" = false
+    [task_overrides.drawer-open]   # one task's runs
+    "pebble.budget" = 20000
+    [method_overrides.vlm-score]   # one method's runs
+    "oracle.kind" = "simulated-vlm"
+    [vlm]                          # a real VLM backend: enables rlvlmf-vlm
+    backend = "openai"             # (and makes single-stage use it instead of the mock)
+    [cost]
+    usd_per_call = 0.0             # price of one VLM request, for the cost estimate
+    [metrics]                      # curve/table metric per task (default: success
+    cartpole = "eval/return"       # rate for MetaWorld, return elsewhere)
+
+Later layers win: run preset, ``[overrides]``, ``[task_overrides]``, the method's own
+settings, ``[method_overrides]``, then ``--set`` from the command line. Output::
+
+    OUT/runs/<task>/<method>/   one run directory each (resumed or reused on a rerun)
+    OUT/sweep.json              the resolved grid, per-run status, wall time, device
+    OUT/index.md ...            see sweep_report
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from rlvlmf_jax.run import config as cfg
+
+METAWORLD = ("drawer-open", "soccer", "sweep-into")
+# VLM requests one label costs: the two-stage prompt asks twice (analysis, then the
+# label), the single-stage once; a score query scores both images of the pair.
+CALLS_PER_LABEL = {"two_stage": 2, "single_stage": 1, "score": 2}
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One line of the paper's comparison: a reward source and its settings."""
+
+    reward: str
+    """gt | sparse | learned."""
+    settings: tuple[tuple[str, Any], ...] = ()
+    """Config overrides that make the method (``oracle.kind``, ``pebble.feedback``)."""
+    teacher: str = ""
+    """Which sweep-file teacher it uses: "" (fixed), "vlm" (needs [vlm]), "vlm-or-mock"."""
+    about: str = ""
+    """One line for the index page."""
+
+
+METHODS: dict[str, Method] = {
+    "rlvlmf-simulated": Method("learned", (("oracle.kind", "simulated-vlm"),),
+                               about="RL-VLM-F, simulated-VLM teacher (offline)"),
+    "rlvlmf-mock": Method("learned", (("oracle.kind", "mock-vlm"),),
+                          about="RL-VLM-F through the HTTP client and the mock VLM server"),
+    "rlvlmf-vlm": Method("learned", (("oracle.kind", "vlm"),), teacher="vlm",
+                         about="RL-VLM-F with the real VLM of [vlm]"),
+    "gt-preference": Method("learned", (("oracle.kind", "gt"),),
+                            about="preferences from GT progress (perfect teacher)"),
+    "vlm-score": Method("learned", (("pebble.feedback", "score"),
+                                    ("oracle.kind", "simulated-vlm")),
+                        about="VLM Score: a 0-1 score per image regressed with MSE"),
+    "gt-dense": Method("gt", about="SAC on the task's dense reward"),
+    "gt-sparse": Method("sparse", about="SAC on the task's success indicator"),
+    "single-stage": Method("learned", (("oracle.prompt", "single_stage"),),
+                           teacher="vlm-or-mock",
+                           about="RL-VLM-F with the single-stage prompt (ablation)"),
+}
+SWEEP_KEYS = ("tasks", "methods", "seeds", "seed", "title", "presets", "overrides",
+              "task_overrides", "method_overrides", "vlm", "cost", "metrics")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """One (task, method) cell of the grid."""
+
+    task: str
+    method: str
+    config: cfg.RunConfig | None  # None: skipped
+    note: str = ""  # why it was skipped
+
+    @property
+    def name(self) -> str:
+        return f"{self.task}/{self.method}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    title: str
+    tasks: tuple[str, ...]
+    methods: tuple[str, ...]
+    seeds: int
+    runs: tuple[RunSpec, ...]
+    metrics: dict[str, str]  # task -> curve/table metric
+    usd_per_call: float
+    source: str  # the sweep file
+
+
+def load(path: Path | str, seeds: int | None = None, extra: dict[str, Any] | None = None) -> Sweep:
+    """Reads and resolves a sweep file; every mistake is a one-line ``ConfigError``."""
+    path = Path(path)
+    if not path.is_file():
+        raise cfg.ConfigError(f"no sweep file {path}")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise cfg.ConfigError(f"{path}: {err}") from None
+    try:
+        return _resolve(raw, path, seeds, extra or {})
+    except cfg.ConfigError as err:
+        raise cfg.ConfigError(f"{path}: {err}") from None
+
+
+def _names(raw: dict, key: str, known: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    value = raw.get(key)
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        raise cfg.ConfigError(f"{key} must be a non-empty list of names")
+    unknown = [v for v in value if v not in known]
+    if unknown:
+        raise cfg.ConfigError(f"unknown {key[:-1]} {unknown[0]!r} (known: {', '.join(known)})")
+    return tuple(dict.fromkeys(value))
+
+
+def _table(raw: dict, key: str, names: tuple[str, ...] | None = None) -> dict[str, Any]:
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise cfg.ConfigError(f"[{key}] must be a table")
+    if names is not None:
+        unknown = [k for k in value if k not in names]
+        if unknown:
+            raise cfg.ConfigError(f"[{key}] names {unknown[0]!r}, which the sweep does not run")
+    return value
+
+
+def _resolve(raw: dict, path: Path, seeds: int | None, extra: dict[str, Any]) -> Sweep:
+    from rlvlmf_jax import envs
+
+    unknown = sorted(set(raw) - set(SWEEP_KEYS))
+    if unknown:
+        raise cfg.ConfigError(f"unknown sweep key {unknown[0]!r} (known: {', '.join(SWEEP_KEYS)})")
+    tasks = _names(raw, "tasks", envs.names())
+    methods = _names(raw, "methods", tuple(METHODS))
+    seeds = int(seeds if seeds is not None else raw.get("seeds", 5))
+    if seeds < 1:
+        raise cfg.ConfigError("seeds must be >= 1")
+    presets = _table(raw, "presets", tasks)
+    common = _table(raw, "overrides")
+    per_task = _table(raw, "task_overrides", tasks)
+    per_method = _table(raw, "method_overrides", methods)
+    vlm = _table(raw, "vlm")
+    cost = _table(raw, "cost")
+    metrics = {t: str(_table(raw, "metrics", tasks).get(t, default_metric(t))) for t in tasks}
+    bad = sorted(set(cost) - {"usd_per_call"})
+    if bad:
+        raise cfg.ConfigError(f"unknown [cost] key {bad[0]!r} (known: usd_per_call)")
+    runs = []
+    for task in tasks:
+        for name in methods:
+            method = METHODS[name]
+            if method.teacher == "vlm" and not vlm.get("backend"):
+                runs.append(RunSpec(task, name, None, "skipped: no [vlm] backend configured"))
+                continue
+            layers: dict[str, Any] = {"seeds": seeds, "seed": int(raw.get("seed", 0)),
+                                      **common, **per_task.get(task, {})}
+            layers.update(method.settings)
+            if method.teacher and vlm.get("backend"):
+                layers.update({"oracle.kind": "vlm", **{f"oracle.{k}": v for k, v in vlm.items()}})
+            elif method.teacher == "vlm-or-mock":
+                layers["oracle.kind"] = "mock-vlm"
+            layers.update(per_method.get(name, {}))
+            layers.update(extra)
+            if method.reward != "learned":  # the GT baselines have no teacher
+                layers = {k: v for k, v in layers.items() if not k.startswith(("oracle.", "pebble."))}
+            config = cfg.resolve(task, method.reward, presets.get(task), layers)
+            runs.append(RunSpec(task, name, config))
+    return Sweep(str(raw.get("title", path.stem)), tasks, methods, seeds, tuple(runs), metrics,
+                 float(cost.get("usd_per_call", 0.0)), str(path))
+
+
+def default_metric(task: str) -> str:
+    return "eval/success_rate" if task in METAWORLD else "eval/return"
+
+
+# ---------------------------------------------------------------------------- running
+def run(sweep: Sweep, out: Path | str, *, log=None) -> list[dict[str, Any]]:
+    """Runs every cell not yet finished into ``out/runs`` (a rerun resumes an
+    interrupted cell and reuses finished ones); writes ``out/sweep.json``; returns
+    the per-run records."""
+    from rlvlmf_jax.run.loop import train
+
+    log = log or (lambda m: print(m, file=sys.stderr))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    records = []
+    for i, spec in enumerate(sweep.runs, 1):
+        run_dir = out / "runs" / spec.task / spec.method
+        record: dict[str, Any] = {"task": spec.task, "method": spec.method,
+                                  "run_dir": str(run_dir.relative_to(out))}
+        if spec.config is None:
+            log(f"[{i}/{len(sweep.runs)}] {spec.name}: {spec.note}")
+            records.append({**record, "status": "skipped", "note": spec.note})
+            continue
+        if (run_dir / "summary.json").is_file():
+            _same_config(run_dir, spec.config)
+            log(f"[{i}/{len(sweep.runs)}] {spec.name}: finished earlier, reused")
+            records.append({**record, "status": "done", "reused": True})
+            continue
+        resume = (run_dir / "config.json").is_file()
+        log(f"[{i}/{len(sweep.runs)}] {spec.name}: {spec.config.seeds} seeds x "
+            f"{spec.config.steps} steps" + (" (resumed)" if resume else ""))
+        t0 = time.perf_counter()
+        result = train(spec.config, run_dir, resume=resume)
+        records.append({**record, "status": "done", "reused": False,
+                        "sweep_wall_s": time.perf_counter() - t0,
+                        "env_steps": result.env_steps})
+    about = {"title": sweep.title, "source": sweep.source, "tasks": sweep.tasks,
+             "methods": sweep.methods, "seeds": sweep.seeds, "metrics": sweep.metrics,
+             "usd_per_call": sweep.usd_per_call, "runs": records}
+    (out / "sweep.json").write_text(json.dumps(about, indent=2) + "\n")
+    return records
+
+
+def _same_config(run_dir: Path, config: cfg.RunConfig) -> None:
+    changed = cfg.diff(cfg.load(run_dir / "config.json"), config)
+    changed = [k for k in changed if not k.startswith("log.")]
+    if changed:
+        raise cfg.ConfigError(f"{run_dir} holds a finished run with other settings "
+                              f"({', '.join(changed[:4])}); use another --out")
