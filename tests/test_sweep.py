@@ -1,0 +1,224 @@
+"""``rlvlmf sweep``: the grid, its one-line errors, the VLM-Score path, every output of a
+tiny sweep (its table equal to the runs' own summaries), and sharded seeds giving the
+same per-seed results as unsharded ones (4 CPU devices in a child process, since XLA's
+device count is fixed when JAX starts)."""
+
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rlvlmf_jax.cli import main
+from rlvlmf_jax.run import config as cfg
+from rlvlmf_jax.run import sweep
+
+REPO = Path(__file__).resolve().parents[1]
+SWEEPS = REPO / "configs" / "sweeps"
+
+
+def _write(tmp_path, text: str) -> Path:
+    path = tmp_path / "sweep.toml"
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+@pytest.mark.parametrize("body, message", [
+    ('tasks = ["cartpole"]\nmethods = ["rlvlmf-magic"]\n', "unknown method 'rlvlmf-magic'"),
+    ('tasks = ["cartpol"]\nmethods = ["gt-dense"]\n', "unknown task 'cartpol'"),
+    ('tasks = ["cartpole"]\nmethods = ["gt-dense"]\nbudget = 3\n', "unknown sweep key 'budget'"),
+    ('tasks = ["cartpole"]\nmethods = ["gt-dense"]\n[overrides]\n"sac.nope" = 1\n',
+     "unknown config key 'sac.nope'"),
+    ('tasks = ["cartpole"]\nmethods = ["gt-dense"]\n[task_overrides.soccer]\nsteps = 1\n',
+     "names 'soccer', which the sweep does not run"),
+    ('tasks = ["cartpole"]\nmethods = ["gt-dense"]\n[cost]\nusd = 1\n', "unknown [cost] key"),
+])
+def test_bad_sweep_files_are_one_line_errors(tmp_path, capsys, body, message):
+    assert main(["sweep", str(_write(tmp_path, body)), "--list"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+
+
+def test_the_paper_sweep_resolves_every_method():
+    grid = sweep.load(SWEEPS / "cartpole_drawer.toml")
+    assert grid.seeds == 5 and grid.tasks == ("cartpole", "drawer-open")
+    runs = {r.name: r for r in grid.runs}
+    assert len(runs) == 16
+    assert runs["cartpole/rlvlmf-vlm"].config is None  # no [vlm] backend: skipped, noted
+    assert "no [vlm] backend" in runs["cartpole/rlvlmf-vlm"].note
+    c = {name: r.config for name, r in runs.items() if r.config is not None}
+    assert c["cartpole/rlvlmf-simulated"].oracle.kind == "simulated-vlm"
+    assert c["cartpole/rlvlmf-mock"].oracle.kind == "mock-vlm"
+    assert c["cartpole/gt-preference"].oracle.kind == "gt"
+    assert c["cartpole/vlm-score"].pebble.feedback == "score"
+    assert (c["cartpole/single-stage"].oracle.prompt, c["cartpole/single-stage"].oracle.kind) \
+        == ("single_stage", "mock-vlm")
+    assert (c["cartpole/gt-dense"].reward, c["cartpole/gt-sparse"].reward) == ("gt", "sparse")
+    # the paper's schedules: CartPole 50 / 5000 / 10000 over 500k, drawer 40 / 4000 / 20000
+    pole, drawer = c["cartpole/rlvlmf-simulated"], c["drawer-open/rlvlmf-simulated"]
+    assert (pole.steps, pole.pebble.queries_per_session, pole.pebble.session_every,
+            pole.pebble.budget, pole.sac.batch_size) == (500_000, 50, 5000, 10000, 1024)
+    assert (drawer.steps, drawer.pebble.queries_per_session, drawer.pebble.session_every,
+            drawer.pebble.budget, drawer.pebble.unsup_steps) == (1_000_000, 40, 4000, 20000, 9000)
+    assert all(x.seeds == 5 for x in c.values())
+    assert grid.metrics == {"cartpole": "eval/return", "drawer-open": "eval/success_rate"}
+
+
+def test_a_vlm_backend_enables_the_vlm_methods(tmp_path):
+    path = _write(tmp_path, """\
+        tasks = ["cartpole"]
+        methods = ["rlvlmf-vlm", "single-stage", "gt-dense"]
+        seeds = 3
+        [vlm]
+        backend = "gemini"
+        model = "gemini-1.5-pro"
+        [method_overrides.single-stage]
+        "oracle.in_flight" = 4
+        """)
+    grid = sweep.load(path, extra={"steps": "2000"})
+    vlm, single, dense = (r.config for r in grid.runs)
+    assert (vlm.oracle.kind, vlm.oracle.backend, vlm.oracle.model) == ("vlm", "gemini",
+                                                                       "gemini-1.5-pro")
+    assert (single.oracle.kind, single.oracle.prompt, single.oracle.in_flight) == \
+        ("vlm", "single_stage", 4)
+    assert dense.steps == 2000 and dense.seeds == 3
+
+
+def test_simulated_score_teacher():
+    from rlvlmf_jax.oracle.teachers import SimulatedScore
+
+    images = np.zeros((1000, 4, 4, 3), np.uint8)
+    progress = np.linspace(0.0, 0.2, 1000)
+    perfect = SimulatedScore(progress_range=0.2, noise=0.0, unsure=0.0).score(images, progress)
+    np.testing.assert_allclose(perfect.scores, progress / 0.2, atol=1e-6)
+    noisy = SimulatedScore(progress_range=0.2, noise=0.2, unsure=0.1, seed=1).score(images,
+                                                                                  progress)
+    missing = np.isnan(noisy.scores)
+    assert 0.05 < missing.mean() < 0.15
+    ok = noisy.scores[~missing]
+    assert ok.min() >= 0 and ok.max() <= 1
+    assert np.corrcoef(ok, progress[~missing])[0, 1] > 0.8
+
+
+def test_scores_imply_preferences():
+    from rlvlmf_jax.pebble.scores import as_preferences
+
+    s = np.array([[0.1, 0.9], [0.8, 0.2], [0.5, 0.5], [-1.0, 0.3]], np.float32)
+    np.testing.assert_array_equal(as_preferences(s), [1.0, 0.0, 0.5, -1.0])
+
+
+@pytest.mark.slow
+def test_vlm_score_run_regresses_perfect_scores(tmp_path):
+    """pebble.feedback=score with the noise-free score teacher (oracle.kind=gt): both
+    images of every query are scored, the labels they imply are all correct, and the
+    reward it learns ranks stored frames like GT progress."""
+    from rlvlmf_jax.run.loop import train
+
+    overrides = dict(TINY, **{"oracle.kind": "gt", "pebble.feedback": "score",
+                              "pebble.reward_epochs": 20, "steps": 600, "seeds": 2})
+    config = cfg.resolve("cartpole", "learned", None, overrides)
+    train(config, tmp_path / "run")
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    stored = np.load(tmp_path / "run" / "labels.npz")
+    assert stored["scores"].shape == (2 * 16, 2)  # 2 seeds x 2 sessions x 8 pairs
+    assert np.all(stored["scores"] >= 0)
+    assert summary["analysis/label_accuracy"] == 1.0
+    assert summary["analysis/spearman_replay"] > 0.3, summary
+
+
+TINY = {k: v for k, v in sweep.tomllib.loads((SWEEPS / "tiny_cpu.toml").read_text())
+        ["overrides"].items()}
+
+
+@pytest.mark.slow
+def test_tiny_sweep_writes_every_output_and_the_table_matches_the_runs(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(SWEEPS / "tiny_cpu.toml"), "--out", str(out)]) == 0
+    for name in ("index.md", "results.md", "results.csv", "curves.csv", "sweep.json",
+                 "learning_curves.png", "label_accuracy_cartpole.png",
+                 "label_accuracy_drawer-open.png", "reward_alignment_drawer-open.png"):
+        assert (out / name).is_file(), name
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert [(r["task"], r["method"]) for r in rows] == [
+        ("cartpole", "gt-dense"), ("cartpole", "rlvlmf-simulated"),
+        ("drawer-open", "gt-dense"), ("drawer-open", "rlvlmf-simulated")]
+    curves = list(csv.DictReader(open(out / "curves.csv")))
+    index = (out / "index.md").read_text()
+    for row in rows:
+        run = out / "runs" / row["task"] / row["method"]
+        summary = json.loads((run / "summary.json").read_text())
+        metric = "eval/success_rate" if row["task"] == "drawer-open" else "eval/return"
+        assert row["metric"] == metric and row["seeds"] == "2"
+        assert float(row["mean"]) == pytest.approx(summary[metric]["mean"], rel=1e-12)
+        assert float(row["stderr"]) == pytest.approx(summary[metric]["stderr"], rel=1e-12,
+                                                     abs=1e-12)
+        assert json.loads(row["per_seed"]) == summary[metric]["per_seed"]
+        assert float(row["wall_s"]) == pytest.approx(summary["wall_s"])
+        learned = row["method"] == "rlvlmf-simulated"
+        assert int(row["labels"]) == (2 * 16 if learned else 0)  # 2 seeds x the budget
+        assert int(row["vlm_calls"]) == (2 * 2 * 16 if learned else 0)  # two-stage
+        assert row["device"].endswith("cpu")
+        last = [c for c in curves if (c["task"], c["method"]) == (row["task"], row["method"])][-1]
+        assert int(last["step"]) == 400 and float(last["mean"]) == pytest.approx(
+            summary[metric]["mean"])  # the figure's last point is the table's number
+        assert f"{row['task']} / {row['method']}" in index
+    # a rerun reuses every finished run and redraws the outputs
+    before = (out / "runs/cartpole/gt-dense/metrics.jsonl").read_text()
+    assert main(["sweep", str(SWEEPS / "tiny_cpu.toml"), "--out", str(out)]) == 0
+    assert "finished earlier, reused" in capsys.readouterr().err
+    assert (out / "runs/cartpole/gt-dense/metrics.jsonl").read_text() == before
+    assert main(["sweep", str(SWEEPS / "tiny_cpu.toml"), "--out", str(out),
+                 "--report-only"]) == 0
+
+
+_CHILD = """
+import json, os, sys
+import jax
+from rlvlmf_jax.run import config as cfg, sharding
+from rlvlmf_jax.run.loop import train
+
+assert jax.device_count() == 4, jax.devices()
+overrides = json.loads(sys.argv[2])
+out = {}
+for mode in ("off", "auto"):
+    os.environ["RLVLMF_SHARDING"] = mode
+    for reward in ("gt", "learned"):
+        config = cfg.resolve("cartpole", reward, None, overrides if reward == "learned"
+                             else {k: v for k, v in overrides.items()
+                                   if not k.startswith(("pebble.", "oracle."))})
+        result = train(config, f"{sys.argv[1]}/{mode}-{reward}")
+        actor = jax.tree.leaves(result.state.seeds.sac.actor_params)
+        out[f"{mode}/{reward}"] = {
+            "where": sharding.describe(result.state),
+            "eval": {k: v.tolist() for k, v in result.final_eval.items()},
+            "actor": [float(abs(x).sum()) for x in jax.device_get(actor)[0]]}
+print("RESULT " + json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_sharded_seeds_give_the_unsharded_results(tmp_path):
+    """4 seeds over 4 CPU devices vs the same 4 seeds on one device (GT and RL-VLM-F)."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    overrides = dict(TINY, seeds=4)
+    proc = subprocess.run([sys.executable, "-c", _CHILD, str(tmp_path), json.dumps(overrides)],
+                          env=env, capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
+    res = json.loads(line[len("RESULT "):])
+    for reward in ("gt", "learned"):
+        off, on = res[f"off/{reward}"], res[f"auto/{reward}"]
+        assert off["where"] == "1 x cpu" and on["where"] == "4 x cpu"
+        assert on["eval"].keys() == off["eval"].keys()
+        for key in off["eval"]:
+            np.testing.assert_allclose(on["eval"][key], off["eval"][key], rtol=1e-4,
+                                       atol=1e-4, err_msg=f"{reward} {key}")
+        np.testing.assert_allclose(on["actor"], off["actor"], rtol=1e-4)
+        assert all(math.isfinite(x) for x in on["actor"])
