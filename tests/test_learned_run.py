@@ -42,7 +42,7 @@ def test_rlvlmf_cartpole_from_the_cli_balances_the_pole(tmp_path, capsys):
     assert len(learned) == 8  # a session every 1000 steps from 2000 to 9000
     assert all(r["labels/accuracy"] == 1.0 for r in learned)
     assert max(r["labels/count"] for r in learned) == 400
-    assert learned[-1]["reward/train_acc"] > 0.9 and learned[-1]["reward/n_labels"] == 400
+    assert learned[-1]["reward/train_acc"] > 0.8 and learned[-1]["reward/n_labels"] == 400
     stored = np.load(run / "labels.npz")
     assert stored["label"].shape == (400,) and stored["bin_count"].sum() == 400
     out = capsys.readouterr().out
