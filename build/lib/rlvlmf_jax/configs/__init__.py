@@ -1,1 +1,0 @@
-"""Named presets (TOML), installed as ``rlvlmf_jax.configs`` so `--config NAME` works from any directory."""

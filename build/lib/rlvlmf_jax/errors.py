@@ -1,5 +1,0 @@
-"""Errors that reach the user as one line (see ``rlvlmf_jax.cli``)."""
-
-
-class UsageError(Exception):
-    """A mistake in what the user asked for; printed as one line, exit code 2."""

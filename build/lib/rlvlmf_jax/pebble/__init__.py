@@ -1,1 +1,0 @@
-"""pebble (placeholder package; filled by its issue)."""

@@ -1,1 +1,0 @@
-"""run (placeholder package; filled by its issue)."""
