@@ -19,10 +19,11 @@ from rlvlmf_jax.run import config
 
 N_EPISODES = 50
 MAX_SPEED = 4.0  # m/s: the glass moves at <= 0.5 m/s; sloshing stays well below this
-# two particles closer than this (in spacings) have merged: PBF cannot part them again
-# without the solver's minimum distance (without it, 5-30% of the particles ended in
-# exactly coincident pairs); with it the closest pair seen is ~0.1 spacing
-MERGED = 0.05
+# Two particles closer than this (in spacings) have merged. Without the solver's
+# minimum distance 5-30% of the particles ended an episode in exactly coincident pairs
+# (distance 0), which PBF never parts again; with it the closest pair seen in 100
+# full-size episodes was 0.02 spacing (a corner clamp right after a push).
+MERGED = 0.005
 # non-background pixel fraction (the water alone) of a 64 px frame: ~0.02 at 384 particles
 WATER_FRACTION = (0.01, 0.04)
 
@@ -51,15 +52,16 @@ def _episodes(task, keys, expert):
     return jax.device_get(jax.jit(jax.vmap(episode))(keys, expert))
 
 
-def _census(x, glass):
-    """numpy: [B] particles inside the glass's cavity, inside its walls, and outside,
-    from positions [B, N, 3] and glass [B, 4] (floor-centre x, half-sizes, height)."""
-    lx, ly, z = x[..., 0] - glass[:, None, 0], x[..., 1], x[..., 2]
+def _census(x, glass, tol=1e-4):
+    """numpy, from positions [B, N, 3] and glass [B, 4] (floor-centre x, half-sizes,
+    height): [B, N] in the glass (SoftGym's ``in_glass``: within its outer box up to
+    the rim) and [B, N] inside its solid walls or floor (more than ``tol`` m deep)."""
+    lx, ly, z = np.abs(x[..., 0] - glass[:, None, 0]), np.abs(x[..., 1]), x[..., 2]
     ax, ay, h = glass[:, None, 1], glass[:, None, 2], glass[:, None, 3]
-    top = z <= h + pw.WALL
-    box = (np.abs(lx) <= ax + pw.WALL) & (np.abs(ly) <= ay + pw.WALL) & top
-    cavity = (np.abs(lx) < ax) & (np.abs(ly) < ay) & (z >= pw.WALL) & top
-    return cavity.sum(1), (box & ~cavity).sum(1), (~box).sum(1)
+    inside = (lx <= ax + pw.WALL) & (ly <= ay + pw.WALL) & (z <= h + pw.WALL)
+    block = (lx < ax + pw.WALL - tol) & (ly < ay + pw.WALL - tol) & (z < h - tol)
+    cavity = (lx < ax + tol) & (ly < ay + tol) & (z > pw.WALL - tol)
+    return inside, block & ~cavity
 
 
 def _min_pair_distance(x):
@@ -129,16 +131,22 @@ def test_episode_is_finite_and_calm(full):
     assert np.all(full["done"][:, :-1] == 0) and np.all(full["done"][:, -1] == 1)
 
 
-def test_every_particle_is_accounted_for(task, full):
-    """Counted from positions in numpy: all 384 are in the glass or out on the table,
-    none inside a wall or under the table, and no two merged into one."""
-    cavity, wall, outside = _census(full["x"], full["glass"])
-    np.testing.assert_array_equal(cavity + outside, 384)
-    np.testing.assert_array_equal(wall, 0)
-    assert full["x"][..., 2].min() >= pw.SPACING / 2 - 1e-6
-    np.testing.assert_allclose(full["obs"][:, -1, 5], cavity / 384, atol=1e-6)  # state agrees
-    gap = _min_pair_distance(full["x"]) / pw.SPACING
-    assert np.all(gap > MERGED), gap
+def _check_accounted_for(out, n):
+    """Every particle still a particle of its own, somewhere it may be: finite, on or
+    above the table, not inside the glass's walls or floor, not merged with another;
+    and the state's in / out fractions are the numpy count."""
+    assert out["x"].shape[1] == n and np.all(np.isfinite(out["x"]))
+    assert out["x"][..., 2].min() >= pw.SPACING / 2 - 1e-6
+    inside, in_solid = _census(out["x"], out["glass"])
+    assert not in_solid.any(), in_solid.sum(1)
+    np.testing.assert_allclose(out["obs"][:, -1, 5], inside.mean(1), atol=1e-6)
+    np.testing.assert_allclose(out["obs"][:, -1, 6], 1.0 - inside.mean(1), atol=1e-6)
+    gap = _min_pair_distance(out["x"]) / pw.SPACING
+    assert np.all(gap > MERGED), gap.min()
+
+
+def test_every_particle_is_accounted_for(full):
+    _check_accounted_for(full, 384)
 
 
 def test_progress_against_observation(task, full):
@@ -165,11 +173,8 @@ def test_expert_succeeds_and_random_fails_over_50_episodes(stats):
     assert expert >= 0.9, expert
     assert rand <= 0.1, rand
     # and every one of the 100 stays physical, with all 64 particles accounted for
-    assert np.all(np.isfinite(stats["x"])) and stats["vmax"].max() < MAX_SPEED
-    cavity, wall, outside = _census(stats["x"], stats["glass"])
-    np.testing.assert_array_equal(cavity + outside, 64)
-    np.testing.assert_array_equal(wall, 0)
-    assert np.all(_min_pair_distance(stats["x"]) > MERGED * pw.SPACING)
+    assert stats["ke"].max() < 0.5 and stats["vmax"].max() < MAX_SPEED
+    _check_accounted_for(stats, 64)
 
 
 def test_images_show_water_target_and_motion(task, full):
