@@ -79,9 +79,13 @@ def seed_mesh(devices: list) -> Mesh:
 
 
 def state_shardings(state: Any, mesh: Mesh) -> Any:
-    """``P("seed")`` for every leaf under ``state.seeds``, replicated for the rest."""
+    """``P("seed")`` for every leaf under ``state.seeds``, replicated for the rest.
+
+    Empty leaves (MJX's zero-size fields, ``[S, 0]``) are replicated: XLA hands them
+    back replicated whatever they came in as, and a compiled chunk must get back the
+    shardings it was compiled for."""
     split, whole = NamedSharding(mesh, PartitionSpec(AXIS)), NamedSharding(mesh, PartitionSpec())
-    per_seed = jax.tree.map(lambda _: split, state.seeds)
+    per_seed = jax.tree.map(lambda x: split if np.size(x) else whole, state.seeds)
     rest = jax.tree.map(lambda _: whole, state.replace(seeds=None))
     return rest.replace(seeds=per_seed)
 
