@@ -85,7 +85,9 @@ def bench(task, batch: int, steps: int, render: int, shadows: bool, repeats: int
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=envs.names(),
+                   help="default: the MetaWorld three; any registered task works, e.g. the "
+                   "deformable ones with --batches 256 1024 (issue 7's benchmark)")
     p.add_argument("--quick", action="store_true", help="small batches, for a CPU")
     p.add_argument("--batches", type=int, nargs="+", help="override the batch sizes")
     p.add_argument("--steps", type=int, help="env steps per timed call")
@@ -102,7 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"device": device_name(), "host": platform.node(), "steps_per_call": steps,
               "render_size": cfg["size"], "tasks": {}}
     for name in args.tasks:
-        task = envs.make(name, randomize=True)
+        task = envs.make(name, randomize=True) if name in TASKS else envs.make(name)
         rows = []
         for batch in batches:
             rows.append({"mode": "state", **bench(task, batch, steps, 0, False, args.repeats)})
