@@ -249,7 +249,6 @@ class Delayed(BaseOracle):
         self.inner, self.latency_s, self.in_flight = inner, float(latency_s), int(in_flight)
         self._slots = [0.0] * self.in_flight  # monotonic time at which each slot frees up
         self._slots_lock = threading.Lock()
-        self._inner_lock = threading.Lock()
 
     def _schedule(self, n_pairs: int) -> float:
         """Books ``n_pairs`` pairs on the slots; returns when the last one is done."""
@@ -263,8 +262,7 @@ class Delayed(BaseOracle):
 
     def label(self, pairs: PairBatch) -> LabelBatch:
         deadline = self._schedule(len(pairs))
-        with self._inner_lock:  # scripted teachers keep one RNG
-            out = self.inner.label(pairs)
+        out = self.inner.label(pairs)  # thread-safe: teachers lock their own RNG
         time.sleep(max(0.0, deadline - time.monotonic()))
         return out
 

@@ -45,11 +45,10 @@ def load_policy(run_dir: Path, step: int | None = None):
 
 def _trainer_and_abstract_state(config: cfg.RunConfig):
     if config.reward == "learned":
-        from rlvlmf_jax.run.learned import make_algo
+        from rlvlmf_jax.run import learned
 
-        algo = make_algo(config)
-        key = jax.random.PRNGKey(config.seed)
-        return algo.trainer, jax.eval_shape(lambda k: algo.init(k, config.seeds)[0], key)
+        algo = learned.make_algo(config)
+        return algo.trainer, learned.abstract_state(algo, config)
     trainer = loop.make_trainer(config)
     return trainer, loop.abstract_state(trainer, config)
 

@@ -40,6 +40,12 @@ def make_algo(config: cfg.RunConfig, task: Any | None = None) -> RLVLMF:
     return _cached_algo(config.task, config.sac, config.train, config.pebble)
 
 
+def abstract_state(algo: RLVLMF, config: cfg.RunConfig):
+    """The training state's shapes (for restoring a checkpoint), computed, not built."""
+    return jax.eval_shape(lambda k: algo.init(k, config.seeds)[0],
+                          jax.random.PRNGKey(config.seed))
+
+
 @functools.lru_cache(maxsize=2)
 def _cached_algo(task_name: str, sac, train, pebble) -> RLVLMF:
     from rlvlmf_jax import envs
@@ -61,8 +67,7 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     k_loop = jax.random.fold_in(key, _LOOP_STREAM)
     start = ckpt.latest_step() if resume else None
     if start is not None:
-        abstract = jax.eval_shape(lambda k: algo.init(k, config.seeds)[0], key)
-        state, meta = ckpt.restore(start, abstract)
+        state, meta = ckpt.restore(start, abstract_state(algo, config))
         progress = LoopProgress.from_dict(meta["loop"])
     else:
         state, progress = algo.init(key, config.seeds)

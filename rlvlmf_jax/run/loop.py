@@ -186,17 +186,10 @@ def _timings(config: cfg.RunConfig, metrics: dict, dt: float) -> dict[str, float
 
 
 def _progress(config: cfg.RunConfig, initial: int):
-    from tqdm.auto import tqdm
+    from rlvlmf_jax.pebble.loop import progress_bar_for
 
-    return tqdm(
-        total=config.steps,
-        initial=initial,
-        unit="step",
-        unit_scale=True,
-        desc=f"{config.task} {config.reward} x{config.seeds}",
-        disable=not config.log.progress,
-        dynamic_ncols=True,
-    )
+    return progress_bar_for(config.steps, config.log.progress, initial,
+                            f"{config.task} {config.reward} x{config.seeds}")
 
 
 def _advance(bar, steps: int, metrics: dict, scalars: dict) -> None:

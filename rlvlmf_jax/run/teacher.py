@@ -98,14 +98,8 @@ class _MockOracle:
     def __init__(self, client, server):
         self._client, self._server = client, server
 
-    def __getattr__(self, name: str):
+    def __getattr__(self, name: str):  # label, submit, score, stats: the client's
         return getattr(self._client, name)
-
-    def label(self, pairs):
-        return self._client.label(pairs)
-
-    def submit(self, pairs):
-        return self._client.submit(pairs)
 
     def close(self) -> None:
         try:
