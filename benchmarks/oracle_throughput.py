@@ -11,8 +11,18 @@ after a training run's first session; then about ``--seconds`` of waves are time
 single-stage prompt makes one HTTP call per label; the two-stage rows make two in a
 row, so their target is ``in_flight / (2 * latency)``.
 
-    python benchmarks/oracle_throughput.py               # full grid, about 2 minutes
+    python benchmarks/oracle_throughput.py               # full grid, about 1.5 minutes
     python benchmarks/oracle_throughput.py --seconds 2   # quicker, noisier
+    python benchmarks/oracle_throughput.py --latencies 0.5 --in-flight 64 \\
+        --two-stage-in-flight '' --out /tmp/row.json     # one row, about 7 s
+
+It writes JSON (``--out``, default next to this file) naming the machine: CPU model,
+CPU count (and how many this process may use), OS, Python, and the 1/5/15-minute load
+average before and after; each row also records the 1-minute load when it started, the
+client's and the mock's CPU use, and the TCP connections the client opened while timed
+(0 when keep-alive works: the untimed wave opened one per request in flight). Other
+work on a shared machine skews every number: compare rows measured at similar load.
+The exit status is 1 if any row misses the target.
 """
 
 from __future__ import annotations
@@ -70,10 +80,12 @@ def measure(proc: subprocess.Popen, url: str, latency: float, in_flight: int, wa
             timeout_s=30.0)
         with VLMOracle(cfg, "to balance the brown pole on the black cart to be upright") as oracle:
             oracle.label(warm)  # untimed: starts the threads and opens the connections
+            opened, load_1min = oracle.transport.connections_opened(), (load() or [None])[0]
             cpu, server_cpu, start = time.process_time(), server_cpu_s(proc), time.perf_counter()
             out = oracle.label(pairs)
             elapsed = time.perf_counter() - start
             cpu, server_cpu = time.process_time() - cpu, server_cpu_s(proc) - server_cpu
+            opened = oracle.transport.connections_opened() - opened
             stats = oracle.stats()
     target = in_flight / (calls * latency)
     rate = n / elapsed
@@ -81,32 +93,56 @@ def measure(proc: subprocess.Popen, url: str, latency: float, in_flight: int, wa
             "elapsed_s": round(elapsed, 3), "labels_per_s": round(rate, 3),
             "target_per_s": round(target, 3), "ratio": round(rate / target, 4),
             "ok": int(sum(r == "ok" for r in out.reasons)), "retries": int(stats.get("retries", 0)),
-            "http_calls": int(stats.get("http_calls", 0)),
+            "http_calls": int(stats.get("http_calls", 0)), "connections_opened": opened,
+            "load_1min": load_1min,
             "client_cpu_ms_per_label": round(cpu / n * 1e3, 2),
             "client_cpu_cores": round(cpu / elapsed, 3),
             "server_cpu_cores": round(server_cpu / elapsed, 3)}
 
 
-def device() -> str:
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, " \
-           f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
+def cpu_model() -> str:
+    """The CPU's marketing name (Linux), else what ``platform`` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
-def load() -> str:
-    """The 1-minute load average: other work on a shared machine skews every number."""
-    return f"{os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else "n/a"
+def machine() -> dict:
+    """What the numbers depend on: the client is CPU-bound at high request rates."""
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "usable_cpus": usable,
+            "os": f"{platform.system()} {platform.release()}",
+            "python": platform.python_version()}
+
+
+def device(m: dict) -> str:
+    return f"{m['cpu']}, {m['cpu_count']} CPU cores, {m['os']}, Python {m['python']}"
+
+
+def load() -> list[float]:
+    """The 1/5/15-minute load averages: other work on a shared machine skews every number."""
+    return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else []
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--latencies", default="0.5,2", help="mock latencies in seconds")
-    parser.add_argument("--in-flight", default="1,8,32,64")
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--latencies", default="0.5,2",
+                        help="mock answer latencies in seconds (default: %(default)s)")
+    parser.add_argument("--in-flight", default="1,8,32,64",
+                        help="requests in flight, single-stage prompt (default: %(default)s)")
     parser.add_argument("--seconds", type=float, default=5.0,
                         help="timed seconds per configuration (labels = in_flight x waves, "
                         "waves = max(4, seconds / per-label latency))")
     parser.add_argument("--two-stage-in-flight", default="32",
-                        help="in-flight values also measured with the two-stage prompt ('' = none)")
-    parser.add_argument("--out", default=str(Path(__file__).with_suffix(".json")))
+                        help="in-flight values also measured with the two-stage prompt "
+                        "('' = none; default: %(default)s)")
+    parser.add_argument("--out", default=str(Path(__file__).with_suffix(".json")),
+                        help="JSON results file (default: %(default)s)")
     args = parser.parse_args()
     rows, load_before = [], load()
     for latency in (float(x) for x in args.latencies.split(",")):
@@ -125,11 +161,12 @@ def main() -> int:
         finally:
             proc.terminate()
             proc.wait(10)
-    result = {"benchmark": "oracle_throughput", "device": device(),
+    m = machine()
+    result = {"benchmark": "oracle_throughput", "device": device(m), "machine": m,
               "load_average": {"before": load_before, "after": load()},
               "time": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
-    print(f"\nDevice: {result['device']}; 1-min load average {load_before} before, "
+    print(f"\nDevice: {result['device']}; load average (1/5/15 min) {load_before} before, "
           f"{result['load_average']['after']} after\n")
     print("| prompt | latency (s) | in flight | labels | labels/s | target | ratio | "
           "client CPU (cores) | mock CPU (cores) |")

@@ -113,7 +113,10 @@ class LabelCache:
     their rows, and the next writer commits all of them in one transaction. Each ``put``
     still returns only after its own rows are durable, but 64 threads share one fsync
     instead of waiting for 64 in turn (~5 ms each on an ordinary disk). Reads go through
-    a second connection, so they never wait behind an fsync.
+    one connection per thread, so they never wait behind an fsync, nor behind each other:
+    a shared read connection under a lock made every lookup wait for the GIL while
+    holding that lock (``execute`` drops and retakes the GIL), and with 64 worker threads
+    a 50 us lookup took 5-8 ms of wall time on average (a tenth of them over 20 ms).
     """
 
     def __init__(self, path: str | Path, store_images: bool = True, sync: str = "normal"):
@@ -123,11 +126,14 @@ class LabelCache:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.store_images = store_images
-        self._wlock, self._rlock, self._qlock = threading.Lock(), threading.Lock(), threading.Lock()
+        self._wlock, self._qlock = threading.Lock(), threading.Lock()
         self._queue: list[_Pending] = []
         self._wdb = self._connect()
         self._wdb.executescript(SCHEMA)
-        self._rdb = self._connect()
+        self._local = threading.local()
+        self._readers: dict[threading.Thread, tuple[sqlite3.Connection, threading.Lock]] = {}
+        self._readers_lock = threading.Lock()
+        self._closed = False
 
     def _connect(self) -> sqlite3.Connection:
         db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None,
@@ -136,9 +142,28 @@ class LabelCache:
         db.execute(f"PRAGMA synchronous={self.sync}")
         return db
 
+    def _reader(self) -> tuple[sqlite3.Connection, threading.Lock]:
+        """This thread's read connection and the lock ``close`` takes to shut it.
+
+        Connections of threads that have ended are closed as new threads arrive, so a
+        cache shared by many short-lived threads holds one connection per live thread.
+        """
+        mine = getattr(self._local, "reader", None)
+        if mine is None:
+            with self._readers_lock:
+                if self._closed:
+                    raise sqlite3.ProgrammingError("Cannot operate on a closed database.")
+                for thread in [t for t in self._readers if not t.is_alive()]:
+                    self._readers.pop(thread)[0].close()
+                mine = self._readers[threading.current_thread()] = (self._connect(),
+                                                                    threading.Lock())
+            self._local.reader = mine
+        return mine
+
     def _read(self, sql: str, args=()) -> list:
-        with self._rlock:
-            return self._rdb.execute(sql, args).fetchall()
+        db, lock = self._reader()
+        with lock:  # only close() ever waits on it
+            return db.execute(sql, args).fetchall()
 
     def _write(self, statements: list[tuple[str, tuple]]) -> None:
         """Commits ``statements`` atomically (with whatever else is queued); durable on return."""
@@ -242,9 +267,13 @@ class LabelCache:
                      for s, i in images.items()])
 
     def close(self) -> None:
-        with self._wlock, self._rlock:
+        with self._wlock, self._readers_lock:
+            self._closed = True
             self._wdb.close()
-            self._rdb.close()
+            for db, lock in self._readers.values():
+                with lock:
+                    db.close()
+            self._readers.clear()
 
     def __enter__(self) -> LabelCache:
         return self
