@@ -19,8 +19,7 @@ row, so their target is ``in_flight / (2 * latency)``.
 It writes JSON (``--out``, default next to this file) naming the machine: CPU model,
 CPU count (and how many this process may use), OS, Python, and the 1/5/15-minute load
 average before and after; each row also records the 1-minute load when it started, the
-client's and the mock's CPU use, and the TCP connections the client opened while timed
-(0 when keep-alive works: the untimed wave opened one per request in flight). Other
+client's and the mock's CPU use. Other
 work on a shared machine skews every number: compare rows measured at similar load.
 The exit status is 1 if any row misses the target.
 """
@@ -80,12 +79,11 @@ def measure(proc: subprocess.Popen, url: str, latency: float, in_flight: int, wa
             timeout_s=30.0)
         with VLMOracle(cfg, "to balance the brown pole on the black cart to be upright") as oracle:
             oracle.label(warm)  # untimed: starts the threads and opens the connections
-            opened, load_1min = oracle.transport.connections_opened(), (load() or [None])[0]
+            load_1min = (load() or [None])[0]
             cpu, server_cpu, start = time.process_time(), server_cpu_s(proc), time.perf_counter()
             out = oracle.label(pairs)
             elapsed = time.perf_counter() - start
             cpu, server_cpu = time.process_time() - cpu, server_cpu_s(proc) - server_cpu
-            opened = oracle.transport.connections_opened() - opened
             stats = oracle.stats()
     target = in_flight / (calls * latency)
     rate = n / elapsed
@@ -93,7 +91,7 @@ def measure(proc: subprocess.Popen, url: str, latency: float, in_flight: int, wa
             "elapsed_s": round(elapsed, 3), "labels_per_s": round(rate, 3),
             "target_per_s": round(target, 3), "ratio": round(rate / target, 4),
             "ok": int(sum(r == "ok" for r in out.reasons)), "retries": int(stats.get("retries", 0)),
-            "http_calls": int(stats.get("http_calls", 0)), "connections_opened": opened,
+            "http_calls": int(stats.get("http_calls", 0)),
             "load_1min": load_1min,
             "client_cpu_ms_per_label": round(cpu / n * 1e3, 2),
             "client_cpu_cores": round(cpu / elapsed, 3),

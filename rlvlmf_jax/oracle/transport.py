@@ -1,28 +1,18 @@
 """HTTP with the faults real APIs have: rate limits, retries, timeouts, bad keys.
 
-One ``Transport`` is shared by all worker threads. It sends through one thread-safe
-urllib3 pool whose size is the in-flight limit, so every request in flight keeps its
-keep-alive connection (a smaller pool closes the surplus after each reply and the next
-request pays a new TCP/TLS handshake). It calls urllib3 directly rather than through a
-``requests.Session``: at 64 requests in flight the client is bound by Python's GIL, and
-``requests`` re-merging session settings, cookies and hooks on every call cost about
-0.4 ms of CPU under the GIL per request (0.9 ms against urllib3's 0.5), the largest
-share of a label's GIL time. Proxies, ``NO_PROXY`` and the CA bundle are still read
-the way ``requests`` reads them, once. Redirects are followed as urllib3 follows them:
-307/308 re-send the POST, 303 turns it into a GET, and 301/302 keep the POST (where
-``requests`` re-sent a GET that no completion endpoint answers); the Authorization
-header never follows a redirect to another host. No cookies are kept.
-Every call first takes a slot from the ``RateLimiter``; a 429 with ``Retry-After``
-pauses the limiter for *all* threads, since the server's limit is shared too.
+One ``Transport`` is shared by all worker threads. Each thread gets its own
+``requests.Session`` (sessions are not documented as thread-safe), so connections are
+kept alive per worker. Every call first takes a slot from the ``RateLimiter``; a 429
+with ``Retry-After`` pauses the limiter for *all* threads, since the server's limit is
+shared too.
 
 Errors leave this module as one of three exceptions, each with a message that has been
-scrubbed of the API key and never chains the urllib3 exception (whose text can quote
-URLs and hosts):
+scrubbed of the API key and never chains the ``requests`` exception (whose text can
+quote URLs and hosts):
 
-* ``FatalOracleError`` -- 401/403/404: a bad key or a bad model (or a base_url that is
-  no URL); nothing else will work, so the oracle stops at once with one clear message.
-* ``RequestRejected`` -- another 4xx (e.g. 400), or a redirect loop, for this one
-  request: this pair gets -1.
+* ``FatalOracleError`` -- 401/403/404: a bad key or a bad model; nothing else will work,
+  so the oracle stops at once with one clear message.
+* ``RequestRejected`` -- another 4xx for this one request (e.g. 400): this pair gets -1.
 * ``RetriesExhausted`` -- 429/5xx/timeouts/resets/malformed replies past ``max_retries``.
 """
 
@@ -39,12 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-import requests.utils
-import urllib3
-from urllib3.exceptions import (
-    HTTPError, LocationValueError, MaxRetryError, NewConnectionError, ResponseError,
-)
-from urllib3.exceptions import TimeoutError as Urllib3Timeout
+import requests
 
 log = logging.getLogger("rlvlmf_jax.oracle")
 T = TypeVar("T")
@@ -171,70 +156,21 @@ class Counters:
             return dict(self.values)
 
 
-def _text(data: bytes) -> str:
-    return data.decode("utf-8", "replace")
-
-
-def _error_message(data: bytes) -> str:
+def _error_message(resp: requests.Response) -> str:
     """The server's own error text, short (APIs put the useful part in error.message)."""
     try:
-        err = json.loads(data).get("error", {})
+        err = resp.json().get("error", {})
         msg = err.get("message", "") if isinstance(err, dict) else str(err)
     except (ValueError, AttributeError):
-        msg = _text(data)
+        msg = resp.text
     return " ".join(str(msg).split())[:200]
 
 
-def _is_key_error(status: int, data: bytes) -> bool:
+def _is_key_error(resp: requests.Response) -> bool:
     """Gemini answers a bad key with HTTP 400 (API_KEY_INVALID), not 401: still fatal."""
-    text = _text(data)
-    return status == 400 and ("API_KEY_INVALID" in text or "api key not valid" in text.lower())
-
-
-def _failure(err: HTTPError) -> tuple[str, str]:
-    """(why, kind) for a request that got no reply. Kinds: "timeouts" and
-    "connection_errors" (refused, reset, truncated, TLS, proxy), split as ``requests``
-    splits them, are retried; "fatal" (no valid URL) and "rejected" (a redirect loop)
-    are not. urllib3 wraps some failures in MaxRetryError; the reason inside is what
-    happened."""
-    if isinstance(err, MaxRetryError) and err.reason is not None:
-        err = err.reason
-    if isinstance(err, LocationValueError):
-        return "the URL is not valid (bad base_url?)", "fatal"
-    if isinstance(err, ResponseError):
-        return "too many redirects", "rejected"
-    if isinstance(err, Urllib3Timeout) and not isinstance(err, NewConnectionError):
-        return "request timed out", "timeouts"
-    return f"connection failed ({type(err).__name__})", "connection_errors"
-
-
-def connection_pool(base_url: str | None, max_connections: int) -> urllib3.PoolManager:
-    """The pool every worker thread sends through, holding ``max_connections`` keep-alive
-    connections per host.
-
-    Proxies (``HTTPS_PROXY``, ``ALL_PROXY``, ``NO_PROXY``, ...) are read from the
-    environment once, with ``requests``' own rules; netrc is left out on purpose (it
-    could inject credentials we did not choose). The CA bundle is REQUESTS_CA_BUNDLE or
-    CURL_CA_BUNDLE if set, else certifi's, as in ``requests``.
-    """
-    import certifi  # a dependency of requests
-
-    ca = os.environ.get("REQUESTS_CA_BUNDLE") or os.environ.get("CURL_CA_BUNDLE") or certifi.where()
-    kw: dict[str, Any] = {"num_pools": 4, "maxsize": max_connections, "block": False,
-                          "cert_reqs": "CERT_REQUIRED",
-                          ("ca_cert_dir" if os.path.isdir(ca) else "ca_certs"): ca}
-    proxies = requests.utils.get_environ_proxies(base_url) if base_url else {}
-    proxy = requests.utils.select_proxy(base_url, proxies) if proxies else None
-    if not proxy:
-        return urllib3.PoolManager(**kw)
-    proxy = requests.utils.prepend_scheme_if_needed(proxy, "http")
-    user, password = requests.utils.get_auth_from_url(proxy)
-    if proxy.lower().startswith("socks"):
-        from urllib3.contrib.socks import SOCKSProxyManager  # needs PySocks, as in requests
-
-        return SOCKSProxyManager(proxy, username=user or None, password=password or None, **kw)
-    auth = urllib3.make_headers(proxy_basic_auth=f"{user}:{password}") if user else None
-    return urllib3.ProxyManager(proxy, proxy_headers=auth, **kw)
+    return resp.status_code == 400 and (
+        "API_KEY_INVALID" in resp.text or "api key not valid" in resp.text.lower()
+    )
 
 
 class Transport:
@@ -249,25 +185,35 @@ class Transport:
         timeout: tuple[float, float],
         seed: int | None = None,
         base_url: str | None = None,
-        max_connections: int = 10,
     ):
         self.name, self.secret, self.policy, self.limiter = name, secret, policy, limiter
+        # requests re-reads the whole environment (proxies, netrc, CA bundle) on every
+        # call when trust_env is on: ~1 ms of GIL per request. Read it once here instead;
+        # netrc is left out on purpose (it could inject credentials we did not choose).
+        self._proxies = requests.utils.get_environ_proxies(base_url or "") if base_url else {}
+        self._verify = os.environ.get("REQUESTS_CA_BUNDLE") or os.environ.get("CURL_CA_BUNDLE") or True
         self.timeout = timeout
         self.counters = Counters()
+        self._local = threading.local()
         self._rng = random.Random(seed)
         self._rng_lock = threading.Lock()
-        self._http = connection_pool(base_url, max_connections)
-        self._timeout = urllib3.Timeout(connect=timeout[0], read=timeout[1])
-        # Follow redirects (urllib3 drops Authorization when one leaves the host), and
-        # retry nothing else here: post() owns retries, with backoff and counters.
-        self._redirects = urllib3.Retry(total=None, connect=0, read=0, redirect=30, status=0,
-                                        other=0, raise_on_redirect=True, raise_on_status=False)
-        self._headers = dict(requests.utils.default_headers())  # User-Agent, Accept, ...
+        self._sessions: list[requests.Session] = []
+        self._sessions_lock = threading.Lock()
 
-    def connections_opened(self) -> int:
-        """TCP connections opened so far: one per request in flight if keep-alive works."""
-        pools = self._http.pools
-        return sum(pools[key].num_connections for key in list(pools.keys()) if key in pools)
+    def _session(self) -> requests.Session:
+        sess = getattr(self._local, "session", None)
+        if sess is None:
+            sess = requests.Session()
+            sess.trust_env = False
+            sess.proxies.update(self._proxies)
+            sess.verify = self._verify
+            adapter = requests.adapters.HTTPAdapter(pool_connections=1, pool_maxsize=2)
+            sess.mount("http://", adapter)
+            sess.mount("https://", adapter)
+            self._local.session = sess
+            with self._sessions_lock:
+                self._sessions.append(sess)
+        return sess
 
     def _sleep_before_retry(self, attempt: int, why: str, retry_after: float | None) -> None:
         with self._rng_lock:
@@ -284,39 +230,34 @@ class Transport:
         """Sends ``body`` (a dict, or JSON bytes) until ``parse`` accepts a reply;
         returns (parsed, seconds)."""
         data = body if isinstance(body, bytes) else json.dumps(body).encode()
-        headers = {**self._headers, **headers}
         for attempt in range(self.policy.max_retries + 1):
             last = attempt == self.policy.max_retries
             self.limiter.acquire()
             self.counters.add("http_calls")
             start = time.monotonic()
             try:
-                resp = self._http.urlopen("POST", url, body=data, headers=headers,
-                                          timeout=self._timeout, retries=self._redirects)
-            except HTTPError as err:  # no reply; raised below, outside this block, unchained
-                resp, (why, kind) = None, _failure(err)
-            if resp is None:
-                if kind == "fatal":
-                    raise FatalOracleError(f"{self.name}: {why}")
-                if kind == "rejected":
-                    raise RequestRejected(f"{self.name}: {why}")
-                self.counters.add(kind)
-                retry_after = None
+                resp = self._session().post(url, data=data, headers=headers, timeout=self.timeout)
+            except requests.Timeout:
+                why, retry_after = "request timed out", None
+                self.counters.add("timeouts")
+            except (requests.ConnectionError, requests.exceptions.ChunkedEncodingError) as err:
+                why, retry_after = f"connection failed ({type(err).__name__})", None
+                self.counters.add("connection_errors")
             else:
                 latency = time.monotonic() - start
-                status = resp.status
+                status = resp.status_code
                 if status == 200:
                     try:
-                        return parse(json.loads(resp.data)), latency
+                        return parse(resp.json()), latency
                     except (ValueError, TypeError, KeyError, AttributeError) as err:
                         # invalid JSON, BadResponse (empty choices) or a reply of odd shape
                         why, retry_after = f"malformed reply ({self.secret.scrub(str(err))[:80]})", None
                         self.counters.add("bad_replies")
-                elif status in FATAL_STATUS or _is_key_error(status, resp.data):
+                elif status in FATAL_STATUS or _is_key_error(resp):
                     self.counters.add(f"http_{status}")
                     raise FatalOracleError(self.secret.scrub(
                         f"{self.name}: HTTP {status} {FATAL_STATUS.get(status, 'bad API key')}: "
-                        f"{_error_message(resp.data)}"
+                        f"{_error_message(resp)}"
                     ))
                 elif status in RETRY_STATUS or status >= 500:
                     self.counters.add(f"http_{status}")
@@ -327,7 +268,7 @@ class Transport:
                 else:
                     self.counters.add(f"http_{status}")
                     raise RequestRejected(self.secret.scrub(
-                        f"{self.name}: HTTP {status}: {_error_message(resp.data)}"
+                        f"{self.name}: HTTP {status}: {_error_message(resp)}"
                     ))
             if last:
                 raise RetriesExhausted(self.secret.scrub(
@@ -337,4 +278,7 @@ class Transport:
         raise AssertionError("unreachable")
 
     def close(self) -> None:
-        self._http.clear()
+        with self._sessions_lock:
+            for sess in self._sessions:
+                sess.close()
+            self._sessions.clear()

@@ -80,7 +80,6 @@ class VLMOracle:
             timeout=(config.connect_timeout_s, config.timeout_s),
             seed=config.seed,
             base_url=b.base_url,
-            max_connections=config.max_in_flight,  # one kept alive per request in flight
         )
         self._owns_cache = cache is None and config.cache_path is not None
         self.cache = cache or (LabelCache(config.cache_path, config.store_images,
