@@ -141,9 +141,26 @@ class LabelPipeline:
         for reason, count in self.reasons.items():
             if reason != Reason.OK:
                 out[f"labels/reason_{reason}"] = count / total
+        out.update(oracle_usage(self.oracle))
         return out
 
     def close(self) -> None:
         self._executor.shutdown(wait=True)
         self.oracle.close()
 
+
+
+USAGE_KEYS = ("http_calls", "tokens_in", "tokens_out", "cost_usd", "calls_without_price",
+              "retries")
+"""The counters of a VLM client that say what a run cost (scripted teachers have none)."""
+
+
+def oracle_usage(oracle: Any) -> dict[str, float]:
+    """``oracle/<counter>`` for the usage counters of a VLM client (HTTP calls, tokens,
+    dollars from the configured prices), so runs record what they paid, measured from
+    the responses; empty for teachers that do not call a model."""
+    stats = getattr(oracle, "stats", None)
+    if not callable(stats):
+        return {}
+    values = stats()
+    return {f"oracle/{k}": float(values[k]) for k in USAGE_KEYS if k in values}

@@ -64,12 +64,19 @@ def _read_run(run_dir: Path, metric: str, usd_per_call: float) -> dict[str, Any]
     feedback = config.get("pebble", {}).get("feedback", "preference")
     prompt = "score" if feedback == "score" else config.get("oracle", {}).get("prompt", "two_stage")
     calls = labels * CALLS_PER_LABEL[prompt] if learned else 0
+    cost, cost_source = calls * usd_per_call, "calls x price" if learned else "-"
+    if "oracle/http_calls" in summary:  # a VLM client was asked: what it really did
+        calls = int(summary["oracle/http_calls"])
+        if summary.get("oracle/calls_without_price", 0) == 0 and "oracle/cost_usd" in summary:
+            cost, cost_source = float(summary["oracle/cost_usd"]), "tokens x price"
+        else:
+            cost = calls * usd_per_call
     row = {"metric": metric, "mean": final["mean"], "stderr": final["stderr"],
            "per_seed": final["per_seed"], "seeds": seeds, "env_steps": summary["env_steps"],
            "wall_s": summary["wall_s"], "compile_s": summary.get("compile_s", math.nan),
            "device": f"{about.get('devices', 1)} x {about.get('device', '?')}",
            "labels": labels, "teacher": config["oracle"]["kind"] if learned else "-",
-           "vlm_calls": calls, "est_cost_usd": calls * usd_per_call,
+           "vlm_calls": calls, "est_cost_usd": cost, "cost_source": cost_source,
            "label_accuracy": summary.get("analysis/label_accuracy", math.nan),
            "curve": {"step": steps, "mean": mean, "stderr": stderr}}
     for name in ("labels", "alignment"):
@@ -82,7 +89,7 @@ def _read_run(run_dir: Path, metric: str, usd_per_call: float) -> dict[str, Any]
 # ---------------------------------------------------------------------------- tables
 TABLE_COLUMNS = ("task", "method", "metric", "mean", "stderr", "per_seed", "seeds",
                  "env_steps", "wall_s", "device", "teacher", "labels", "label_accuracy",
-                 "vlm_calls", "est_cost_usd", "status")
+                 "vlm_calls", "est_cost_usd", "cost_source", "status")
 
 
 def table_rows(data: dict[str, Any]) -> list[dict[str, Any]]:
@@ -258,10 +265,12 @@ def _write_index(out: Path, data: dict[str, Any], table: str, figures: list) -> 
              "## Final performance", "", table,
              "Final = the last evaluation (deterministic policy), mean ± standard error "
              "over seeds; the same numbers end the curves. Labels: all seeds together. "
-             "VLM calls: what the method's prompt costs per label (2 for two-stage and "
-             "score, 1 for single-stage), counted for scripted teachers too (what a real "
-             f"VLM would have been asked); est. cost = calls x ${data['usd_per_call']} "
-             "per call (`[cost] usd_per_call`).", "",
+             "VLM calls: for runs that asked a VLM client (real or mock), the HTTP calls "
+             "it made and, where the config prices the model, the cost from the tokens "
+             "its responses reported (`cost_source` = tokens x price in results.csv); for "
+             "scripted teachers, what the method's prompt would have cost per label (2 "
+             "for two-stage and score, 1 for single-stage) at "
+             f"${data['usd_per_call']} per call (`[cost] usd_per_call`).", "",
              "Tables: [results.md](results.md), [results.csv](results.csv), "
              "[curves.csv](curves.csv), [sweep.json](sweep.json).", "", "## Figures", ""]
     for title, name in figures:
