@@ -9,6 +9,7 @@ Parts (see DESIGN in the repository): ``rlvlmf_jax.envs`` (MJX tasks),
 
 __version__ = "0.1.0"
 
-from rlvlmf_jax import _quiet
+from rlvlmf_jax import _quiet, _xla_flags
 
 _quiet.install()
+_xla_flags.install()

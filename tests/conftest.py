@@ -8,6 +8,7 @@ program's HLO, lets the second one load instead of compiling.
 import os
 import tempfile
 
+import rlvlmf_jax  # noqa: F401  (sets XLA flags, see rlvlmf_jax._xla_flags, before jax starts)
 import jax
 
 _CACHE = os.environ.get("RLVLMF_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "rlvlmf-jax-test-cache"))

@@ -1,0 +1,24 @@
+"""XLA flags the project needs before JAX starts a backend.
+
+XLA's CPU backend can wedge its multi-threaded Eigen pool on large vmapped programs:
+the call never returns, every thread asleep, no CPU used (seen here intermittently in
+the training loop's first ``int(state.env_steps)`` on a 2-core machine; reported
+upstream with the same stacks, PyAutoLabs/PyAutoFit#1528/#1530). Single-threaded
+Eigen avoids it at ~10% of CPU speed on our tests. The flag only touches the CPU
+backend (GPU runs are unaffected), and a user's own ``xla_cpu_multi_thread_eigen``
+setting in ``XLA_FLAGS`` wins.
+"""
+
+from __future__ import annotations
+
+import os
+
+CPU_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
+
+
+def install() -> None:
+    """Adds the flag to ``XLA_FLAGS`` unless the user set it either way. Effective
+    only if no JAX backend has started yet (importing ``rlvlmf_jax`` first does that)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {CPU_EIGEN_FLAG}".strip()
