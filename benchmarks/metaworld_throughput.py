@@ -116,12 +116,16 @@ def main(argv: list[str] | None = None) -> dict:
                 print(f"{name:12s} {row['mode']:18s} batch {row['batch']:5d}: "
                       f"{row['steps_per_s']:12,.0f} steps/s  (compile {row['compile_s']:.0f} s)",
                       flush=True)
-        result["tasks"][name] = rows
+            result["tasks"][name] = rows
+            _write(result, args.out)  # after every batch: a cut-off run keeps its rows
     print(json.dumps(result, indent=1))
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
     return result
+
+
+def _write(result: dict, path: str | None) -> None:
+    if path:
+        with open(path, "w") as f:
+            json.dump(result, f, indent=1)
 
 
 if __name__ == "__main__":

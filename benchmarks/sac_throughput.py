@@ -28,6 +28,7 @@ import argparse
 import dataclasses
 import itertools
 import json
+import re
 import sys
 import tempfile
 import time
@@ -68,6 +69,7 @@ def grid_point(base: cfg.RunConfig, task, num_envs: int, utd: float, seeds: int,
     t0 = time.perf_counter()
     chunk = trainer.compiled_chunk(state)
     compile_s = time.perf_counter() - t0
+    ops = hlo_op_counts(chunk.as_text())
     state, m = chunk(state)  # warm-up
     jax.block_until_ready(m)
     t0 = time.perf_counter()
@@ -84,7 +86,18 @@ def grid_point(base: cfg.RunConfig, task, num_envs: int, utd: float, seeds: int,
         "env_steps_per_s": env_steps / wall, "updates_per_s": updates / wall,
         "env_steps_per_s_per_seed": env_steps / wall / seeds,
         "updates_per_s_per_seed": updates / wall / seeds,
+        "hlo_ops": ops,
     }
+
+
+def hlo_op_counts(hlo_text: str) -> dict[str, int]:
+    """Kernel-launching instructions in a compiled module (fusions, library calls,
+    loops, conditionals): on a GPU each fusion and custom call is a kernel, and each
+    loop trip and conditional a host round trip, so these explain launch-bound time."""
+    counts = {}
+    for op in ("fusion", "custom-call", "while", "conditional", "copy-start", "all-reduce"):
+        counts[op] = len(re.findall(rf"\s{op}\(", hlo_text))
+    return counts
 
 
 def run_grid(args, base: cfg.RunConfig) -> list[dict]:

@@ -134,3 +134,20 @@ def test_fractional_and_bad_update_ratios():
         TrainConfig(num_envs=4, updates_per_step=0.3).validate()
     with pytest.raises(ValueError, match="multiple"):
         TrainConfig(num_envs=3, chunk_steps=10).validate()
+
+
+def test_unrolled_updates_compute_the_same_chunk(run):
+    """``update_unroll`` changes the compiled program's shape, not its arithmetic."""
+    import dataclasses
+
+    trainer, _, history = run
+    unrolled = Trainer(trainer.task, SAC, dataclasses.replace(TRAIN, update_unroll=2),
+                       reward_fn=_reward_fn, reward_init=_reward_init)
+    state = unrolled.init(jax.random.PRNGKey(0), SEEDS)
+    for expected in history:
+        state, metrics = unrolled.compiled_chunk(state)(state)
+        for key in ("critic/loss", "actor/loss", "alpha/value", "train/episode_return"):
+            np.testing.assert_allclose(metrics[key], expected[key], rtol=1e-5, atol=1e-6,
+                                       err_msg=key)
+    with pytest.raises(ValueError, match="update_unroll"):
+        dataclasses.replace(TRAIN, update_unroll=0).validate()

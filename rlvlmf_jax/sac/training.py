@@ -53,6 +53,10 @@ class TrainConfig:
     chunk_steps: int = 1000
     """Environment steps per seed in one compiled chunk (a multiple of num_envs);
     logging, evaluation and checkpoints happen between chunks."""
+    update_unroll: int = 1
+    """Sequential updates of an iteration unrolled into straight-line code (1 = a
+    loop). On a GPU each loop trip costs a device-to-host round trip of its
+    predicate; unrolling trades that for compile time."""
 
     @property
     def iterations_per_chunk(self) -> int:
@@ -81,6 +85,8 @@ class TrainConfig:
                 f"train.num_envs * train.updates_per_step = {u:g} must be a whole number "
                 "or 1/k"
             )
+        if self.update_unroll < 1:
+            raise ValueError(f"train.update_unroll must be >= 1, got {self.update_unroll}")
         if self.learning_starts < 0:
             raise ValueError("train.learning_starts must be >= 0")
         if self.buffer_capacity < self.num_envs:
@@ -278,7 +284,8 @@ class Trainer:
             return learner.update(sac, batch)
 
         keys = jax.random.split(key, self.config.updates_per_iteration)
-        sac, metrics = jax.lax.scan(one, sac, keys)
+        unroll = min(self.config.update_unroll, self.config.updates_per_iteration)
+        sac, metrics = jax.lax.scan(one, sac, keys, unroll=unroll)
         return sac, jax.tree.map(jnp.mean, metrics)
 
     def _no_updates(self, sac, buffer, key):
