@@ -19,8 +19,8 @@ row, so their target is ``in_flight / (2 * latency)``.
 It writes JSON (``--out``, default next to this file) naming the machine: CPU model,
 CPU count (and how many this process may use), OS, Python, and the 1/5/15-minute load
 average before and after; each row also records the 1-minute load when it started, the
-client's and the mock's CPU use. Other
-work on a shared machine skews every number: compare rows measured at similar load.
+client's and the mock's CPU use. Other work on a shared machine skews every number:
+compare rows measured at similar load.
 The exit status is 1 if any row misses the target.
 """
 

@@ -64,13 +64,11 @@ def _read_run(run_dir: Path, metric: str, usd_per_call: float) -> dict[str, Any]
     feedback = config.get("pebble", {}).get("feedback", "preference")
     prompt = "score" if feedback == "score" else config.get("oracle", {}).get("prompt", "two_stage")
     calls = labels * CALLS_PER_LABEL[prompt] if learned else 0
-    cost, cost_source = calls * usd_per_call, "calls x price" if learned else "-"
     if "oracle/http_calls" in summary:  # a VLM client was asked: what it really did
         calls = int(summary["oracle/http_calls"])
-        if summary.get("oracle/calls_without_price", 0) == 0 and "oracle/cost_usd" in summary:
-            cost, cost_source = float(summary["oracle/cost_usd"]), "tokens x price"
-        else:
-            cost = calls * usd_per_call
+    cost, cost_source = calls * usd_per_call, "calls x price" if learned else "-"
+    if "oracle/cost_usd" in summary and summary.get("oracle/calls_without_price", 0) == 0:
+        cost, cost_source = float(summary["oracle/cost_usd"]), "tokens x price"
     row = {"metric": metric, "mean": final["mean"], "stderr": final["stderr"],
            "per_seed": final["per_seed"], "seeds": seeds, "env_steps": summary["env_steps"],
            "wall_s": summary["wall_s"], "compile_s": summary.get("compile_s", math.nan),
