@@ -4,7 +4,8 @@ Issue 6's learning benchmark: ``rlvlmf train TASK --reward gt --config metaworld
 each task (the authors' SAC, 1M steps by default), the tasks side by side as separate
 processes on the same device (each is launch-bound, so they share a GPU well), each
 capped by ``--limit`` seconds so that a cut-off run still reports the evaluations it
-made. Run directories go to ``--work`` (a full-state checkpoint with a 1M replay buffer
+made. Training starts from randomised object and goal poses, as evaluation always
+does (``random_initial_states=true``; a later override wins). Run directories go to ``--work`` (a full-state checkpoint with a 1M replay buffer
 is large); only the curves come back: JSON (``--out``) with per-task evaluations
 (step, success rate, return), wall time, the final evaluation and the device, and a
 PNG of success rate against environment steps.
@@ -31,7 +32,7 @@ def command(task: str, steps: int, run_dir: Path, eval_every: int, extra: list[s
     return [sys.executable, "-m", "rlvlmf_jax.cli", "train", task, "--reward", "gt",
             "--config", "metaworld", "--steps", str(steps), "--out", str(run_dir),
             "log.progress=false", "log.checkpoint_every=0", "log.tensorboard=false",
-            f"eval.every={eval_every}", *extra]
+            "random_initial_states=true", f"eval.every={eval_every}", *extra]
 
 
 def curve(run_dir: Path) -> dict:

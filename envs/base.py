@@ -71,6 +71,11 @@ class Task(Env):
         self.n_substeps = n_substeps
         self._renderers: dict[tuple, Renderer] = {}
 
+    def evaluation_task(self) -> "Task":
+        """The task evaluation episodes start from: randomised initial states. A task
+        whose resets are always random (the default) evaluates on itself."""
+        return self
+
     # ---------------------------------------------------------------- brax interface
     @property
     def observation_size(self) -> int:

@@ -77,10 +77,20 @@ class SawyerTask(Task):
         super().__init__(scene_xml(scene), n_substeps=N_SUBSTEPS)
         self.randomize = bool(randomize)
         self.goal_observable = bool(goal_observable)
+        self._randomized: SawyerTask | None = None
         m = self.mj_model
         self._hand = m.body("hand").id
         self._claws = (m.body("rightclaw").id, m.body("leftclaw").id)
         self._tips = (m.site("rightEndEffector").id, m.site("leftEndEffector").id)
+
+    def evaluation_task(self) -> "SawyerTask":
+        """This task with object and goal poses drawn over MetaWorld's ranges: a policy
+        trained from the paper's fixed poses is still evaluated on random ones."""
+        if self.randomize:
+            return self
+        if self._randomized is None:
+            self._randomized = type(self)(randomize=True, goal_observable=self.goal_observable)
+        return self._randomized
 
     # ---------------------------------------------------------------- gripper state
     def hand_pos(self, data: mjx.Data) -> jax.Array:

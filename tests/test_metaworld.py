@@ -170,3 +170,26 @@ def test_expert_and_random_over_100_episodes(name):
     assert all(r["finite"].all() for r in runs)
     assert expert >= 95, f"expert solved {expert} of 100"
     assert random <= 5, f"random actions solved {random} of 100"
+
+
+def test_evaluation_draws_random_poses_when_training_uses_fixed_ones():
+    from rlvlmf_jax.run import loop
+    from rlvlmf_jax.sac import SACConfig, TrainConfig, Trainer
+
+    fixed = loop.make_task("drawer-open")
+    assert not fixed.randomize and loop.make_task("drawer-open", True).randomize
+    trainer = Trainer(fixed, SACConfig(), TrainConfig())
+    assert trainer.eval_task("training") is fixed
+    randomized = trainer.eval_task("random")
+    assert randomized.randomize and randomized is trainer.eval_task("random")
+    with pytest.raises(ValueError, match="initial_states"):
+        trainer.eval_task("fixed")
+    cartpole = loop.make_task("cartpole", True)  # always random: its own evaluation task
+    assert cartpole.evaluation_task() is cartpole
+
+    keys = jax.random.split(jax.random.key(3), 8)
+    cabinet_x = {t: np.asarray(jax.jit(jax.vmap(t.reset))(keys).pipeline_state.mocap_pos[:, 1, 0])
+                 for t in (fixed, randomized)}
+    np.testing.assert_array_equal(cabinet_x[fixed], 0.0)  # the paper's pose, every reset
+    assert np.ptp(cabinet_x[randomized]) > 0.05  # MetaWorld's range is x in [-0.1, 0.1]
+    assert np.all(np.abs(cabinet_x[randomized]) <= 0.1)

@@ -73,6 +73,8 @@ def test_eval_writes_results_gif_and_curve(run_dir, capsys):
         (["train", "probe-point", "sac.batch_sise=3"], "unknown config key 'sac.batch_sise'"),
         (["train", "probe-point", "sac.batch_size=big"], "sac.batch_size expects an integer"),
         (["train", "probe-point", "sac.tau=2"], "sac.tau must be in (0, 1]"),
+        (["train", "probe-point", "eval.initial_states=fixed"],
+         "eval.initial_states must be one of random, training"),
         (["train", "probe-point", "--steps", "1001"], "multiple of train.chunk_steps"),
         (["train", "probe-point", "train.num_envs=3"], "multiple of train.num_envs"),
         (["train", "no-such-task"], "unknown task 'no-such-task'"),

@@ -158,8 +158,10 @@ class RLVLMF:
         metrics["time/chunk_s"] = chunk_s
         return state, metrics
 
-    def evaluate(self, state: TrainState, key: jax.Array, episodes: int) -> dict[str, np.ndarray]:
-        return jax.device_get(self.trainer.evaluate_jit(state.seeds.sac, key, episodes))
+    def evaluate(self, state: TrainState, key: jax.Array, episodes: int,
+                 initial_states: str = "random") -> dict[str, np.ndarray]:
+        return jax.device_get(
+            self.trainer.evaluate_jit(state.seeds.sac, key, episodes, initial_states))
 
     # ------------------------------------------------------------------ all of it
     def run(self, oracle: Oracle, *, seeds: int, steps: int, seed: int = 0,

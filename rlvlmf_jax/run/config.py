@@ -29,7 +29,7 @@ from typing import Any
 from rlvlmf_jax.pebble.core import PebbleConfig, check_schedule
 from rlvlmf_jax.run.teacher import TeacherConfig
 from rlvlmf_jax.sac.config import SACConfig
-from rlvlmf_jax.sac.training import TrainConfig
+from rlvlmf_jax.sac.training import EVAL_INITIAL_STATES, TrainConfig
 
 # The presets shipped with the package (configs/ installed as rlvlmf_jax.configs).
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -68,9 +68,17 @@ class EvalConfig:
     """Environment steps per seed between evaluations (at the first chunk boundary at
     or after each multiple); the end of the run is always evaluated. 0: only the end."""
 
+    initial_states: str = "random"
+    """random: evaluation episodes start from randomised initial states (MetaWorld:
+    object and goal poses over MetaWorld's ranges, even when training uses the paper's
+    fixed poses); training: from the training distribution."""
+
     def validate(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"eval.episodes must be >= 1, got {self.episodes}")
+        if self.initial_states not in EVAL_INITIAL_STATES:
+            raise ValueError(f"eval.initial_states must be one of "
+                             f"{', '.join(EVAL_INITIAL_STATES)}, got {self.initial_states!r}")
         if self.every < 0:
             raise ValueError(f"eval.every must be >= 0, got {self.every}")
 
@@ -108,6 +116,10 @@ class RunConfig:
     """Independent runs trained together as one vmapped program."""
     seed: int = 0
     """Base random seed; run i of a multi-seed run uses fold_in(PRNGKey(seed), i)."""
+    random_initial_states: bool = False
+    """Train from randomised initial states: the MetaWorld tasks then draw object and
+    goal poses over MetaWorld's ranges at every reset instead of the paper's fixed ones
+    (the other tasks always start from random states and ignore it)."""
     preset: str = ""
     """Preset the values started from (informational; set by the loader)."""
     sac: SACConfig = SACConfig()

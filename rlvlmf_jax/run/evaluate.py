@@ -56,7 +56,8 @@ def _trainer_and_abstract_state(config: cfg.RunConfig):
 def evaluate_run(run_dir: Path, episodes: int | None = None, step: int | None = None) -> dict:
     config, trainer, sac, step = load_policy(run_dir, step)
     episodes = episodes or config.eval.episodes
-    ev = trainer.evaluate_jit(sac, loop.eval_key(config, step), episodes)
+    ev = trainer.evaluate_jit(sac, loop.eval_key(config, step), episodes,
+                              config.eval.initial_states)
     out: dict[str, Any] = {"step": step, "episodes": episodes}
     for key, values in jax.device_get(ev).items():
         mean, stderr, per_seed = summarize(values)
@@ -74,7 +75,7 @@ def episode_frames(
         raise cfg.ConfigError(f"--seed-index must be in [0, {config.seeds})")
     one = jax.tree.map(lambda x: x[seed_index], sac)
     key = jax.random.fold_in(loop.eval_key(config, step), seed_index)
-    task = trainer.task
+    task = trainer.eval_task(config.eval.initial_states)
     rollout_fn = jax.jit(lambda s, k: rollout.eval_rollout(task, s, k, episodes, True))
     r = rollout_fn(one, key)
     size = size or getattr(task, "vlm_image_size", 128)

@@ -37,7 +37,8 @@ _LOOP_STREAM = 0x100F  # fold_in tag of the loop's keys (sessions, learning, res
 def make_algo(config: cfg.RunConfig, task: Any | None = None) -> RLVLMF:
     if task is not None:
         return RLVLMF(task, config.sac, config.train, config.pebble)
-    return _cached_algo(config.task, config.sac, config.train, config.pebble)
+    return _cached_algo(config.task, config.random_initial_states, config.sac, config.train,
+                        config.pebble)
 
 
 def abstract_state(algo: RLVLMF, config: cfg.RunConfig):
@@ -47,10 +48,8 @@ def abstract_state(algo: RLVLMF, config: cfg.RunConfig):
 
 
 @functools.lru_cache(maxsize=2)
-def _cached_algo(task_name: str, sac, train, pebble) -> RLVLMF:
-    from rlvlmf_jax import envs
-
-    return RLVLMF(envs.make(task_name), sac, train, pebble)
+def _cached_algo(task_name: str, random_initial_states: bool, sac, train, pebble) -> RLVLMF:
+    return RLVLMF(gt_loop.make_task(task_name, random_initial_states), sac, train, pebble)
 
 
 def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = False,
@@ -97,7 +96,7 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
             if gt_loop._due(config.eval.every, before, progress.env_steps, last):
                 t0 = time.perf_counter()
                 ev = algo.evaluate(state, gt_loop.eval_key(config, progress.env_steps),
-                                   config.eval.episodes)
+                                   config.eval.episodes, config.eval.initial_states)
                 metrics.update(ev)
                 scalars["time/eval_s"] = time.perf_counter() - t0
                 final_eval = {k: v for k, v in metrics.items() if k.startswith("eval/")}

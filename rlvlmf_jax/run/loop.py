@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import json
 import sys
 import time
@@ -56,14 +57,25 @@ def make_trainer(config: cfg.RunConfig, task: Any | None = None) -> Trainer:
         raise cfg.ConfigError(f"reward {config.reward!r} has no SAC-only trainer")
     if task is not None:
         return Trainer(task, config.sac, config.train, REWARD_SOURCES[config.reward])
-    return _cached_trainer(config.task, config.reward, config.sac, config.train)
+    return _cached_trainer(config.task, config.random_initial_states, config.reward,
+                           config.sac, config.train)
 
 
 @functools.lru_cache(maxsize=4)
-def _cached_trainer(task_name: str, reward: str, sac, train) -> Trainer:
+def _cached_trainer(task_name: str, random_initial_states: bool, reward: str, sac,
+                    train) -> Trainer:
+    task = make_task(task_name, random_initial_states)
+    return Trainer(task, sac, train, REWARD_SOURCES[reward])
+
+
+def make_task(task_name: str, random_initial_states: bool = False) -> Any:
+    """The training task: ``random_initial_states`` reaches tasks with fixed initial
+    states (the MetaWorld ones, a ``randomize`` argument); the others are random anyway."""
     from rlvlmf_jax import envs
 
-    return Trainer(envs.make(task_name), sac, train, REWARD_SOURCES[reward])
+    cls = envs.task_class(task_name)
+    takes_it = "randomize" in inspect.signature(cls).parameters
+    return cls(randomize=True) if random_initial_states and takes_it else cls()
 
 
 def eval_key(config: cfg.RunConfig, env_steps: int) -> jax.Array:
@@ -157,7 +169,8 @@ def train(
             scalars = _timings(config, metrics, dt)
             if _due(config.eval.every, before, env_steps, last):
                 t0 = time.perf_counter()
-                ev = evaluate(state.seeds.sac, eval_key(config, env_steps), config.eval.episodes)
+                ev = evaluate(state.seeds.sac, eval_key(config, env_steps), config.eval.episodes,
+                              config.eval.initial_states)
                 metrics.update(jax.device_get(ev))
                 scalars["time/eval_s"] = time.perf_counter() - t0
                 final_eval = {k: v for k, v in metrics.items() if k.startswith("eval/")}

@@ -118,6 +118,9 @@ class TrainState:
     chunks: jax.Array  # [] int32, chunks done
 
 
+EVAL_INITIAL_STATES = ("random", "training")
+
+
 class Trainer:
     """Builds and runs the training chunk for one task and configuration.
 
@@ -143,7 +146,7 @@ class Trainer:
         self._init_jit = jax.jit(self._init, static_argnums=1)
         self._chunk_jit = jax.jit(self.chunk, donate_argnums=0)
         self._compiled: dict[Any, Any] = {}
-        self.evaluate_jit = jax.jit(self.evaluate, static_argnums=2)
+        self.evaluate_jit = jax.jit(self.evaluate, static_argnums=(2, 3))
 
     def compiled_chunk(self, state: TrainState):
         """The chunk compiled (ahead of time, once per state shape) for ``state``;
@@ -293,12 +296,22 @@ class Trainer:
         return sac, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self, sac: learner.SACState, key: jax.Array, episodes: int) -> dict:
+    def evaluate(self, sac: learner.SACState, key: jax.Array, episodes: int,
+                 initial_states: str = "random") -> dict:
         """Deterministic evaluation of every seed (``sac`` leaves [S, ...]): ``[S]``
-        ``eval/return`` and ``eval/success_rate``; seed ``i`` uses ``fold_in(key, i)``."""
+        ``eval/return`` and ``eval/success_rate``; seed ``i`` uses ``fold_in(key, i)``.
+        ``initial_states``: "random" (the task's evaluation variant) or "training"."""
+        task = self.eval_task(initial_states)
         num_seeds = sac.step.shape[0]
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num_seeds))
-        return jax.vmap(lambda s, k: rollout.evaluate(self.task, s, k, episodes))(sac, keys)
+        return jax.vmap(lambda s, k: rollout.evaluate(task, s, k, episodes))(sac, keys)
+
+    def eval_task(self, initial_states: str = "random") -> Any:
+        """The task evaluation episodes run on (see ``Task.evaluation_task``)."""
+        if initial_states not in EVAL_INITIAL_STATES:
+            raise ValueError(f"initial_states must be one of {EVAL_INITIAL_STATES}, "
+                             f"got {initial_states!r}")
+        return self.task.evaluation_task() if initial_states == "random" else self.task
 
 
 def _reduce(outs: dict[str, jax.Array], seeds: SeedState, per_iteration: int) -> dict:
