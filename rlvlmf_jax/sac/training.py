@@ -307,11 +307,13 @@ class Trainer:
         return jax.vmap(lambda s, k: rollout.evaluate(task, s, k, episodes))(sac, keys)
 
     def eval_task(self, initial_states: str = "random") -> Any:
-        """The task evaluation episodes run on (see ``Task.evaluation_task``)."""
+        """The task evaluation episodes run on (see ``Task.evaluation_task``; an
+        environment without one evaluates on itself)."""
         if initial_states not in EVAL_INITIAL_STATES:
             raise ValueError(f"initial_states must be one of {EVAL_INITIAL_STATES}, "
                              f"got {initial_states!r}")
-        return self.task.evaluation_task() if initial_states == "random" else self.task
+        variant = getattr(self.task, "evaluation_task", None)
+        return variant() if initial_states == "random" and variant else self.task
 
 
 def _reduce(outs: dict[str, jax.Array], seeds: SeedState, per_iteration: int) -> dict:
