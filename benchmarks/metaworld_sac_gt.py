@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                  "train.num_envs=2", "train.learning_starts=100", "train.chunk_steps=200",
                  "train.buffer_capacity=1000", "eval.episodes=1", *extra]
     work = Path(args.work or tempfile.mkdtemp(prefix="mw_sac_"))
+    work.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     if len(args.tasks) > 1:  # several processes on one GPU: none may take all its memory
         env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / len(args.tasks):.2f}")
