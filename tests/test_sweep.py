@@ -67,6 +67,7 @@ def test_the_paper_sweep_resolves_every_method():
     assert (drawer.steps, drawer.pebble.queries_per_session, drawer.pebble.session_every,
             drawer.pebble.budget, drawer.pebble.unsup_steps) == (1_000_000, 40, 4000, 20000, 9000)
     assert all(x.seeds == 5 for x in c.values())
+    assert (drawer.eval.initial_states, pole.eval.initial_states) == ("training", "random")
     assert grid.metrics == {"cartpole": "eval/return", "drawer-open": "eval/success_rate"}
 
 
