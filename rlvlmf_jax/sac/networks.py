@@ -9,6 +9,8 @@
   log-density (change of variables), numerically stable for large pre-activations.
 
 Kernels use orthogonal initialisation and zero biases, as the authors' ``weight_init``.
+The orthogonal matrices come from :func:`orthogonal_init`, not from a LAPACK QR: on a
+CPU, batched QR (seeds and critics are vmapped) can deadlock XLA's intra-op pool.
 """
 
 from __future__ import annotations
@@ -23,6 +25,36 @@ import jax.numpy as jnp
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
+def orthonormal_columns(a: jax.Array) -> jax.Array:
+    """The Q of ``a``'s QR decomposition with a positive-diagonal R (``a [m, n]``,
+    m >= n, full rank), by Gram-Schmidt with one re-orthogonalisation pass.
+
+    Pure ``jnp`` on purpose: XLA's CPU backend runs a batched ``jnp.linalg.qr`` as a
+    LAPACK call that fans its batch out over the intra-op thread pool and waits; two
+    such calls at once (actor and critic init under ``vmap``) can leave every pool
+    thread waiting on work queued behind them -- a hang seen on a 2-core machine."""
+    n = a.shape[-1]
+
+    def column(j, q):
+        done = q * (jnp.arange(n) < j)  # the finished columns; the rest masked out
+        v = q[:, j]
+        for _ in range(2):  # "twice is enough" (Giraud et al. 2005)
+            v = v - done @ (done.T @ v)
+        return q.at[:, j].set(v / jnp.linalg.norm(v))
+
+    return jax.lax.fori_loop(0, n, column, a)
+
+
+def orthogonal_init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
+    """Uniform (Haar) orthogonal ``[fan_in, fan_out]`` kernel: the same matrix as
+    ``jax.nn.initializers.orthogonal()`` gives for ``key`` (the same Gaussian draw,
+    the same sign convention), without a LAPACK QR."""
+    rows, cols = math.prod(shape[:-1]), shape[-1]
+    z = jax.random.normal(key, (max(rows, cols), min(rows, cols)), dtype)
+    q = orthonormal_columns(z)
+    return jnp.reshape(q.T if rows < cols else q, shape)
+
+
 class MLP(nn.Module):
     """ReLU MLP: ``len(hidden)`` hidden layers, then a linear layer of ``out`` units."""
 
@@ -32,7 +64,7 @@ class MLP(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:  # [..., d_in] -> [..., out] float32
-        init = nn.initializers.orthogonal()
+        init = orthogonal_init
         for width in self.hidden:
             x = nn.relu(nn.Dense(width, kernel_init=init, dtype=self.dtype)(x))
         return nn.Dense(self.out, kernel_init=init, dtype=self.dtype)(x).astype(jnp.float32)
