@@ -153,8 +153,8 @@ def plot_curves(path: Path, data: dict[str, Any]) -> None:
     """The paper's learning-curve figure: a panel per task, a line per method."""
     plt = _pyplot()
     tasks = list(data["tasks"])
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), dpi=120,
-                             squeeze=False)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(max(4.2 * len(tasks), 6.4), 3.6),
+                             dpi=120, squeeze=False)  # wide enough for the title
     for ax, task in zip(axes[0], tasks):
         for r in (r for r in data["runs"] if r["task"] == task and r.get("curve")):
             c = r["curve"]
@@ -171,7 +171,7 @@ def plot_curves(path: Path, data: dict[str, Any]) -> None:
             if lab not in labels:
                 handles.append(h), labels.append(lab)
     fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=min(len(labels), 8) or 1)
-    fig.suptitle(f"{data['title']}: mean ± standard error over seeds", fontsize=10)
+    fig.suptitle(f"{data['title']}\nmean ± standard error over seeds", fontsize=10)
     fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path)
     plt.close(fig)
