@@ -64,6 +64,8 @@ class Task(Env):
     image_size: ClassVar[int] = 64  # default side of the reward model's images
     vlm_image_size: ClassVar[int] = 200  # side of the images sent to the VLM
     success_rule: ClassVar[str] = ""  # one sentence, for docs and `rlvlmf tasks`
+    # True: resets use fixed poses unless built with randomize=True (MetaWorld)
+    fixed_initial_states: ClassVar[bool] = False
 
     def __init__(self, xml: str, n_substeps: int):
         self.mj_model = mujoco.MjModel.from_xml_string(xml)

@@ -69,6 +69,7 @@ class SawyerTask(Task):
     image_size = 64
     vlm_image_size = 300  # the authors' crop for MetaWorld
     hand_init: ClassVar[tuple[float, float, float]]  # fixed start, close to the object
+    fixed_initial_states = True
 
     def __init__(self, scene: str, randomize: bool = False, goal_observable: bool = True):
         """``randomize``: sample object and goal poses from MetaWorld's ranges at every

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import inspect
 import json
 import sys
 import time
@@ -70,12 +69,13 @@ def _cached_trainer(task_name: str, random_initial_states: bool, reward: str, sa
 
 def make_task(task_name: str, random_initial_states: bool = False) -> Any:
     """The training task: ``random_initial_states`` reaches tasks with fixed initial
-    states (the MetaWorld ones, a ``randomize`` argument); the others are random anyway."""
+    states (``Task.fixed_initial_states``: the MetaWorld ones); the others are random
+    anyway."""
     from rlvlmf_jax import envs
 
     cls = envs.task_class(task_name)
-    takes_it = "randomize" in inspect.signature(cls).parameters
-    return cls(randomize=True) if random_initial_states and takes_it else cls()
+    randomize = random_initial_states and getattr(cls, "fixed_initial_states", False)
+    return cls(randomize=True) if randomize else cls()
 
 
 def eval_key(config: cfg.RunConfig, env_steps: int) -> jax.Array:
