@@ -15,3 +15,25 @@ _CACHE = os.environ.get("RLVLMF_TEST_JAX_CACHE", os.path.join(tempfile.gettempdi
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+# pytest-xdist runs the suite on every core (pyproject.toml: -n auto --dist loadscope),
+# one test module per worker at a time. Modules are handed out in collection order, so
+# the longest go first and the workers finish together instead of one waiting on the
+# tiny sweep at the end. Seconds measured on the 2-core CI machine, empty XLA cache
+# (2026-12-16); a module missing from the list only runs later, never wrongly.
+LONGEST_FIRST = (
+    "test_sweep.py",  # ~870 s: the tiny sweep, VLM-Score
+    "test_sweep_sharding.py",  # ~600 s
+    "test_learned_run.py",  # ~560 s
+    "test_metaworld.py",  # ~260 s
+    "test_train_cartpole.py",  # ~120 s
+    "test_train_kill.py",  # ~90 s
+    "test_deformable_cloth.py",  # ~90 s
+    "test_deformable_water.py",  # ~80 s
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Stable sort: the modules of ``LONGEST_FIRST`` in its order, then the rest."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
