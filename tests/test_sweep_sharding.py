@@ -49,8 +49,10 @@ def test_sharded_seeds_give_the_unsharded_results(tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu")
     overrides = dict(TINY, seeds=4)
+    # the timeout only guards against a hang: four runs compile from scratch in the child
+    # (10 min alone on the 2-core CI machine, over 15 min beside another pytest worker)
     proc = subprocess.run([sys.executable, "-c", _CHILD, str(tmp_path), json.dumps(overrides)],
-                          env=env, capture_output=True, text=True, timeout=900, cwd=tmp_path)
+                          env=env, capture_output=True, text=True, timeout=2400, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
     res = json.loads(line[len("RESULT "):])
