@@ -19,8 +19,8 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # pytest-xdist runs the suite on every core (pyproject.toml: -n auto --dist loadscope),
 # one test module per worker at a time. Modules are handed out in collection order, so
 # the longest go first and the workers finish together instead of one waiting on the
-# tiny sweep at the end. Seconds measured on the 2-core CI machine, empty XLA cache
-# (2026-12-16); a module missing from the list only runs later, never wrongly.
+# tiny sweep at the end. Seconds in one process on the 2-core CI machine, empty XLA
+# cache (2026-12-16); a module missing from the list only runs later, never wrongly.
 LONGEST_FIRST = (
     "test_sweep.py",  # ~870 s: the tiny sweep, VLM-Score
     "test_sweep_sharding.py",  # ~600 s
