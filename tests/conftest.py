@@ -7,9 +7,12 @@ program's HLO, lets the second one load instead of compiling.
 
 import os
 import tempfile
+import tomllib
+from pathlib import Path
 
 import rlvlmf_jax  # noqa: F401  (sets XLA flags, see rlvlmf_jax._xla_flags, before jax starts)
 import jax
+import pytest
 
 _CACHE = os.environ.get("RLVLMF_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "rlvlmf-jax-test-cache"))
 jax.config.update("jax_compilation_cache_dir", _CACHE)
@@ -37,3 +40,12 @@ def pytest_collection_modifyitems(config, items):
     """Stable sort: the modules of ``LONGEST_FIRST`` in its order, then the rest."""
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+TINY_SWEEP = Path(__file__).resolve().parents[1] / "configs" / "sweeps" / "tiny_cpu.toml"
+
+
+@pytest.fixture(scope="session")
+def tiny_overrides() -> dict:
+    """The tiny CPU sweep's ``[overrides]``: the budgets of the sweep and sharding tests."""
+    return dict(tomllib.loads(TINY_SWEEP.read_text())["overrides"])

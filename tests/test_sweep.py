@@ -110,13 +110,13 @@ def test_scores_imply_preferences():
 
 
 @pytest.mark.slow
-def test_vlm_score_run_regresses_perfect_scores(tmp_path):
+def test_vlm_score_run_regresses_perfect_scores(tmp_path, tiny_overrides):
     """pebble.feedback=score with the noise-free score teacher (oracle.kind=gt): both
     images of every query are scored, the labels they imply are all correct, and the
     reward it learns ranks stored frames like GT progress."""
     from rlvlmf_jax.run.loop import train
 
-    overrides = dict(TINY, **{"oracle.kind": "gt", "pebble.feedback": "score",
+    overrides = dict(tiny_overrides, **{"oracle.kind": "gt", "pebble.feedback": "score",
                               "pebble.reward_epochs": 20, "steps": 600, "seeds": 2})
     config = cfg.resolve("cartpole", "learned", None, overrides)
     train(config, tmp_path / "run")
@@ -126,10 +126,6 @@ def test_vlm_score_run_regresses_perfect_scores(tmp_path):
     assert np.all(stored["scores"] >= 0)
     assert summary["analysis/label_accuracy"] == 1.0
     assert summary["analysis/spearman_replay"] > 0.3, summary
-
-
-TINY = {k: v for k, v in sweep.tomllib.loads((SWEEPS / "tiny_cpu.toml").read_text())
-        ["overrides"].items()}
 
 
 @pytest.mark.slow

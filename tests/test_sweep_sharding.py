@@ -7,16 +7,9 @@ import math
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-from rlvlmf_jax.run import sweep
-
-TINY = {k: v for k, v in sweep.tomllib.loads(
-    (Path(__file__).resolve().parents[1] / "configs" / "sweeps" / "tiny_cpu.toml").read_text())
-    ["overrides"].items()}
 
 _CHILD = """
 import json, os, sys
@@ -44,11 +37,11 @@ print("RESULT " + json.dumps(out))
 
 
 @pytest.mark.slow
-def test_sharded_seeds_give_the_unsharded_results(tmp_path):
+def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides):
     """4 seeds over 4 CPU devices vs the same 4 seeds on one device (GT and RL-VLM-F)."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu")
-    overrides = dict(TINY, seeds=4)
+    overrides = dict(tiny_overrides, seeds=4)
     # the timeout only guards against a hang: four runs compile from scratch in the child
     # (10 min alone on the 2-core CI machine, over 15 min beside another pytest worker)
     proc = subprocess.run([sys.executable, "-c", _CHILD, str(tmp_path), json.dumps(overrides)],
