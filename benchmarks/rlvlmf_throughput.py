@@ -45,15 +45,19 @@ def _floats(text: str) -> list[float]:
     return [float(x) for x in text.split(",") if x]
 
 
-def one_run(base: cfg.RunConfig, latency: float, in_flight: int) -> dict:
+def one_run(base: cfg.RunConfig, latency: float, in_flight: int,
+            run_dir: Path | None = None) -> dict:
+    """One training run; its run directory goes to ``run_dir`` when given (a call cut
+    short then still returns the metrics it logged), else to a temporary folder."""
     config = cfg.validated(cfg.apply(base, {"oracle.latency_s": latency,
                                             "oracle.in_flight": in_flight}))
     with tempfile.TemporaryDirectory() as tmp:
+        out = run_dir or Path(tmp) / "run"
         t0 = time.perf_counter()
-        result = train_learned(config, Path(tmp) / "run")
+        result = train_learned(config, out)
         wall = time.perf_counter() - t0
-        records = read(Path(tmp) / "run" / "metrics.jsonl")
-        summary = json.loads((Path(tmp) / "run" / "summary.json").read_text())
+        records = read(out / "metrics.jsonl")
+        summary = json.loads((out / "summary.json").read_text())
     pretrain_end = config.train.learning_starts + config.pebble.unsup_steps
     start = pretrain_end + 2 * config.train.chunk_steps  # the learned chunk has compiled
     steady = [r for r in records if "time/wall_s" in r and r["step"] > start]
@@ -89,6 +93,7 @@ def main(argv=None) -> int:
     p.add_argument("--in-flight", type=int, default=32, help="pairs answered at once")
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
     p.add_argument("--out", help="write JSON results here")
+    p.add_argument("--run-dirs", help="keep each run's directory under this folder")
     p.add_argument("overrides", nargs="*", help="config overrides, section.key=value")
     args = p.parse_args(argv)
 
@@ -112,7 +117,8 @@ def main(argv=None) -> int:
           flush=True)
     rows = []
     for latency in _floats(args.latencies):
-        rows.append(one_run(base, latency, args.in_flight))
+        run_dir = Path(args.run_dirs) / f"latency_{latency:g}" if args.run_dirs else None
+        rows.append(one_run(base, latency, args.in_flight, run_dir))
         print(json.dumps(rows[-1]), flush=True)
         if args.out:  # after every run: a call cut short keeps what it measured
             Path(args.out).write_text(json.dumps({**info, "results": rows}, indent=2) + "\n")
