@@ -34,3 +34,7 @@ def test_rlvlmf_cartpole_learns_a_reward_from_gt_preferences():
     # held-out frames by how upright the pole is
     assert float(np.asarray(learned[-1]["reward/spearman_gt"])[0]) > 0.6
     assert np.isfinite(np.asarray(result.final_eval["eval/return"])).all()
+    # pre-training and training ran one compiled chunk; the critic reset switched it
+    # from the k-NN reward to the learned one
+    assert algo.trainer.chunk_compiles == 1
+    assert not np.asarray(result.state.seeds.reward_params.pretraining).any()

@@ -140,3 +140,44 @@ def test_async_sessions_do_not_block_and_arrive_in_order():
     batches = pipeline.drain()
     assert len(batches) == 2 and pipeline.in_flight == 0
     pipeline.close()
+
+
+
+class _ShadeTask:
+    """A stand-in task for the reward plumbing: a frame is one number, its image that
+    shade of grey (no physics, no renderer to compile)."""
+
+    observation_size, horizon, vlm_image_size = 3, 10, 16
+
+    def reset(self, key):
+        return {"shade": jax.random.uniform(key, ())}
+
+    def frame_state(self, state):
+        return state
+
+    def render(self, frames, size):
+        shade = frames["shade"][..., None, None, None]
+        return (255 * shade * jnp.ones((size, size, 3))).astype(jnp.uint8)
+
+
+def test_chunk_reward_is_intrinsic_until_the_critic_reset():
+    """One compiled chunk serves both phases: PebbleParams.pretraining picks the k-NN
+    reward, its reset the learned one (exactly the values of each source)."""
+    from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram
+    from rlvlmf_jax.sac.replay import Transition
+
+    program = PebbleProgram(_ShadeTask(), PebbleConfig(reference_size=16, ensemble=2), 100, 2)
+    params = program.reward_init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (24, 3))
+    params = params.replace(reference=obs[:16], reference_count=jnp.int32(16))
+    zeros = jnp.zeros(8)
+    t = Transition(obs=obs[16:], action=jnp.zeros((8, 1)), reward=zeros, gt_reward=zeros,
+                   success=zeros, next_obs=obs[16:], terminated=zeros, truncated=zeros,
+                   next_frame={"shade": jnp.linspace(0.0, 1.0, 8)})
+    rewards = jax.jit(lambda p: (program.intrinsic_reward(p, t), program.learned_reward(p, t),
+                                 program.chunk_reward(p, t)))
+    knn, learned, chunk = rewards(params)
+    assert bool(params.pretraining) and not np.allclose(knn, learned)
+    np.testing.assert_array_equal(chunk, knn)
+    knn, learned, chunk = rewards(params.replace(pretraining=jnp.zeros((), bool)))
+    np.testing.assert_array_equal(chunk, learned)

@@ -9,6 +9,10 @@ preference buffer, and PEBBLE's state-entropy statistics. Two reward sources rea
 * :meth:`PebbleProgram.learned_reward` -- the ensemble's mean reward of the frame,
   re-rendered on the device from the stored physics state.
 
+The training chunk takes :meth:`PebbleProgram.chunk_reward`, which picks one of the two
+by ``PebbleParams.pretraining`` (cleared at the critic reset): both phases run one
+compiled chunk, so the chunk compiles once per run, not once per phase.
+
 Between chunks (all jitted, vmapped over seeds):
 
 * :meth:`refresh_intrinsic` -- new reference set from the replay, running std
@@ -124,6 +128,7 @@ class PebbleParams:
     entropy: intrinsic.RunningMeanStd
     reference: jax.Array  # [R, obs_dim] stored observations for the k-NN reward
     reference_count: jax.Array  # [] int32
+    pretraining: jax.Array  # [] bool: the chunk trains on the k-NN reward until the critic reset
 
 
 class QueryBatch(struct.PyTreeNode):
@@ -159,7 +164,7 @@ class PebbleProgram:
         return PebbleParams(
             reward=reward_state, prefs=prefs, entropy=intrinsic.RunningMeanStd.create(),
             reference=jnp.zeros((c.reference_size, task.observation_size), jnp.float32),
-            reference_count=jnp.zeros((), jnp.int32))
+            reference_count=jnp.zeros((), jnp.int32), pretraining=jnp.ones((), bool))
 
     # ------------------------------------------------------------------ reward sources
     def images(self, frames: Any, size: int) -> jax.Array:
@@ -175,6 +180,14 @@ class PebbleProgram:
         d = intrinsic.knn_distance(t.next_obs, params.reference, params.reference_count,
                                    self.config.knn_k)
         return d / jnp.maximum(params.entropy.std, 1e-8)
+
+    def chunk_reward(self, params: PebbleParams, t: replay.Transition) -> jax.Array:
+        """The reward of new transitions in the training chunk: intrinsic while
+        pre-training, learned after. A select, not a cond: the predicate is per seed
+        (batched under vmap), and a GPU cond would sync every iteration; the unused
+        k-NN or render is cheap beside the chunk's SAC updates."""
+        return jnp.where(params.pretraining, self.intrinsic_reward(params, t),
+                         self.learned_reward(params, t))
 
     # ------------------------------------------------------------------ between chunks
     def refresh_intrinsic(self, state: TrainState) -> TrainState:
@@ -196,10 +209,13 @@ class PebbleProgram:
         return seed.replace(replay=buffer, reward_params=params)
 
     def reset_critic(self, state: TrainState, key: jax.Array) -> TrainState:
-        """PEBBLE's reset after pre-training: fresh critics, targets and critic optimiser."""
+        """PEBBLE's reset after pre-training: fresh critics, targets and critic optimiser;
+        from here on the chunk trains on the learned reward."""
         keys = jax.random.split(key, state.seeds.sac.step.shape[0])
         sac = jax.vmap(self._reset_seed_critic)(state.seeds.sac, keys)
-        return state.replace(seeds=state.seeds.replace(sac=sac))
+        params = state.seeds.reward_params
+        params = params.replace(pretraining=jnp.zeros_like(params.pretraining))
+        return state.replace(seeds=state.seeds.replace(sac=sac, reward_params=params))
 
     def _reset_seed_critic(self, sac: learner.SACState, key: jax.Array) -> learner.SACState:
         fresh = learner.init(key, self.task.observation_size, self.task.action_size, sac.config)

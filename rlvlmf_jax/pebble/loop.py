@@ -76,9 +76,8 @@ class RLVLMF:
         self.task, self.train_config, self.config = task, train, pebble
         program = ScoreProgram if pebble.feedback == "score" else PebbleProgram
         self.program = program(task, pebble, train.buffer_capacity, train.num_envs)
-        init = self.program.reward_init
-        self.pretrainer = Trainer(task, sac, train, self.program.intrinsic_reward, init)
-        self.trainer = Trainer(task, sac, train, self.program.learned_reward, init)
+        self.trainer = Trainer(task, sac, train, self.program.chunk_reward,
+                               self.program.reward_init)
         self.refresh = jax.jit(self.program.refresh_intrinsic, donate_argnums=0)
         self.learn = jax.jit(self.program.learn, donate_argnums=0)
         self.queries = jax.jit(self.program.queries)
@@ -91,7 +90,7 @@ class RLVLMF:
 
     # ------------------------------------------------------------------ pieces
     def init(self, key: jax.Array, seeds: int) -> tuple[TrainState, LoopProgress]:
-        return self.pretrainer.init(key, seeds), LoopProgress(next_session=self.pretrain_end)
+        return self.trainer.init(key, seeds), LoopProgress(next_session=self.pretrain_end)
 
     def pipeline(self, oracle: Oracle, synchronous: bool = False,
                  progress: LoopProgress | None = None) -> LabelPipeline:
@@ -136,9 +135,8 @@ class RLVLMF:
         (intrinsic refresh, critic reset, a feedback session). Updates ``progress``."""
         state, metrics = self.absorb(state, pipeline, key, progress.env_steps)
         pretraining = progress.env_steps < self.pretrain_end
-        trainer = self.pretrainer if pretraining else self.trainer
         t0 = time.perf_counter()
-        state, chunk_metrics = trainer.compiled_chunk(state)(state)
+        state, chunk_metrics = self.trainer.compiled_chunk(state)(state)
         metrics.update(jax.device_get(chunk_metrics))
         chunk_s = time.perf_counter() - t0
         progress.env_steps += self.train_config.chunk_steps

@@ -158,6 +158,11 @@ class Trainer:
             self._compiled[key] = self._chunk_jit.lower(state).compile()
         return self._compiled[key]
 
+    @property
+    def chunk_compiles(self) -> int:
+        """How many chunk programs have been compiled (one per state shape/sharding)."""
+        return len(self._compiled)
+
     # ------------------------------------------------------------------ state
     def init(self, key: jax.Array, num_seeds: int) -> TrainState:
         """Fresh state of ``num_seeds`` runs; seed ``i`` uses ``fold_in(key, i)``.
