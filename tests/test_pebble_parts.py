@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rlvlmf_jax.oracle.base import EQUAL, BaseOracle, LabelBatch, PairBatch, Reason
+from rlvlmf_jax.oracle.base import BaseOracle, LabelBatch, PairBatch, Reason
 from rlvlmf_jax.oracle.teachers import GTPreference, NoiseModel
 from rlvlmf_jax.pebble import intrinsic, preferences, queries
 from rlvlmf_jax.pebble.labelling import LabelPipeline
