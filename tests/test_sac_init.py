@@ -4,7 +4,6 @@ left in the (vmapped) learner init, whose batched LAPACK QR could hang XLA's CPU
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
