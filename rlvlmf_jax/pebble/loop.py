@@ -90,7 +90,12 @@ class RLVLMF:
 
     # ------------------------------------------------------------------ pieces
     def init(self, key: jax.Array, seeds: int) -> tuple[TrainState, LoopProgress]:
-        return self.trainer.init(key, seeds), LoopProgress(next_session=self.pretrain_end)
+        state = self.trainer.init(key, seeds)
+        if self.pretrain_end == 0:  # no seed or pre-training steps: learned reward at once
+            params = state.seeds.reward_params
+            params = params.replace(pretraining=jax.numpy.zeros_like(params.pretraining))
+            state = state.replace(seeds=state.seeds.replace(reward_params=params))
+        return state, LoopProgress(next_session=self.pretrain_end)
 
     def pipeline(self, oracle: Oracle, synchronous: bool = False,
                  progress: LoopProgress | None = None) -> LabelPipeline:
