@@ -213,9 +213,13 @@ class PebbleProgram:
         from here on the chunk trains on the learned reward."""
         keys = jax.random.split(key, state.seeds.sac.step.shape[0])
         sac = jax.vmap(self._reset_seed_critic)(state.seeds.sac, keys)
+        return self.end_pretraining(state.replace(seeds=state.seeds.replace(sac=sac)))
+
+    def end_pretraining(self, state: TrainState) -> TrainState:
+        """Clears ``PebbleParams.pretraining``: the chunk trains on the learned reward."""
         params = state.seeds.reward_params
         params = params.replace(pretraining=jnp.zeros_like(params.pretraining))
-        return state.replace(seeds=state.seeds.replace(sac=sac, reward_params=params))
+        return state.replace(seeds=state.seeds.replace(reward_params=params))
 
     def _reset_seed_critic(self, sac: learner.SACState, key: jax.Array) -> learner.SACState:
         fresh = learner.init(key, self.task.observation_size, self.task.action_size, sac.config)

@@ -92,9 +92,7 @@ class RLVLMF:
     def init(self, key: jax.Array, seeds: int) -> tuple[TrainState, LoopProgress]:
         state = self.trainer.init(key, seeds)
         if self.pretrain_end == 0:  # no seed or pre-training steps: learned reward at once
-            params = state.seeds.reward_params
-            params = params.replace(pretraining=jax.numpy.zeros_like(params.pretraining))
-            state = state.replace(seeds=state.seeds.replace(reward_params=params))
+            state = self.program.end_pretraining(state)
         return state, LoopProgress(next_session=self.pretrain_end)
 
     def pipeline(self, oracle: Oracle, synchronous: bool = False,
