@@ -39,7 +39,8 @@ print("RESULT " + json.dumps(out))
 @pytest.mark.slow
 def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides):
     """4 seeds over 4 CPU devices vs the same 4 seeds on one device (GT and RL-VLM-F)."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} "
+               "--xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu")
     overrides = dict(tiny_overrides, seeds=4)
     # the timeout only guards against a hang: four runs compile from scratch in the child
