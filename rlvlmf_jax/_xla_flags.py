@@ -23,6 +23,11 @@ CPU_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 def install() -> None:
     """Adds the flag to ``XLA_FLAGS`` unless the user set it either way. Effective
     only if no JAX backend has started yet (importing ``rlvlmf_jax`` first does that)."""
+    add_unless_set(CPU_EIGEN_FLAG)
+
+
+def add_unless_set(flag: str) -> None:
+    """Appends ``--name=value`` to ``XLA_FLAGS`` unless ``name`` is already there."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_multi_thread_eigen" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} {CPU_EIGEN_FLAG}".strip()
+    if flag.lstrip("-").split("=", 1)[0] not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()

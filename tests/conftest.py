@@ -10,19 +10,18 @@ import tempfile
 import tomllib
 from pathlib import Path
 
+import jax
+import pytest
+
+import rlvlmf_jax._xla_flags  # sets the library's XLA flags; no backend started yet
+
 # Compile time dominates the suite on a CPU. XLA's classic elemental emitters compile
 # our MJX + renderer + SAC programs faster than its newer MLIR fusion emitters (the toy
 # RL-VLM-F CartPole test: 152 s -> 93 s on the 2-core machine, 2026-12-17) but run them
 # ~15-20% slower, a net loss for a long run (the README's main job: 248 s -> 296 s), so
 # the switch is the tests' alone. A user's own setting in XLA_FLAGS wins; child
 # processes started by tests inherit it.
-COMPILE_FAST_FLAG = "--xla_cpu_use_fusion_emitters=false"
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {COMPILE_FAST_FLAG}".strip()
-
-import rlvlmf_jax  # noqa: E402,F401  (sets XLA flags, see rlvlmf_jax._xla_flags, before jax starts)
-import jax  # noqa: E402
-import pytest  # noqa: E402
+rlvlmf_jax._xla_flags.add_unless_set("--xla_cpu_use_fusion_emitters=false")
 
 _CACHE = os.environ.get("RLVLMF_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "rlvlmf-jax-test-cache"))
 jax.config.update("jax_compilation_cache_dir", _CACHE)
