@@ -2,11 +2,10 @@
 CartPole, its run directory and figures, and an exact resume.
 
 The end-to-end test is the issue's criterion: with the perfect GT teacher and the
-``cartpole_cpu`` preset cut to 8,000 steps per seed (300 labels: a session of 50 every
-1000 steps from 2000), the deterministic policy balances the pole -- success in >= 80%
-of 10 evaluation episodes -- on a 2-core CPU in under 10 minutes (about 4-6 minutes
-measured here with other jobs running; the full 10,000-step preset reached success
-1.0 from 6,000 steps on).
+``cartpole_cpu`` preset cut to 8,000 steps per seed (400 labels: a session of 80 every
+1000 steps from 2000 to 6000), the deterministic policy balances the pole -- success in >= 80%
+of 10 evaluation episodes -- on a 2-core CPU in under 10 minutes (294 s measured on
+2026-12-17 beside another training run).
 """
 
 import dataclasses
@@ -34,7 +33,7 @@ def test_rlvlmf_cartpole_from_the_cli_balances_the_pole(tmp_path, capsys):
     assert code == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["eval/success_rate"]["mean"] >= SUCCESS, summary
-    assert summary["labels/sent_per_seed"] == 300  # sessions at 2000 ... 7000
+    assert summary["labels/sent_per_seed"] == 400  # sessions at 2000 ... 6000
     assert summary["analysis/label_accuracy"] == 1.0  # a perfect teacher
     assert summary["analysis/spearman_replay"] > 0.5
     for name in ("config.json", "metrics.jsonl", "label_accuracy.png", "reward_alignment.png",
@@ -42,12 +41,12 @@ def test_rlvlmf_cartpole_from_the_cli_balances_the_pole(tmp_path, capsys):
         assert (run / name).is_file(), name
     records = read(run / "metrics.jsonl")
     learned = [r for r in records if "reward/spearman_gt" in r]
-    assert len(learned) == 6  # a session every 1000 steps from 2000 to 7000
+    assert len(learned) == 5  # a session every 1000 steps from 2000 to 6000
     assert all(r["labels/accuracy"] == 1.0 for r in learned)
-    assert max(r["labels/count"] for r in learned) == 300
-    assert learned[-1]["reward/train_acc"] > 0.8 and learned[-1]["reward/n_labels"] == 300
+    assert max(r["labels/count"] for r in learned) == 400
+    assert learned[-1]["reward/train_acc"] > 0.8 and learned[-1]["reward/n_labels"] == 400
     stored = np.load(run / "labels.npz")
-    assert stored["label"].shape == (300,) and stored["bin_count"].sum() == 300
+    assert stored["label"].shape == (400,) and stored["bin_count"].sum() == 400
     out = capsys.readouterr().out
     assert "label accuracy vs GT: 1.000" in out
     # the learned run's checkpoint evaluates like any other run

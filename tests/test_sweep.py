@@ -66,6 +66,29 @@ def test_the_paper_sweep_resolves_every_method():
     assert grid.metrics == {"cartpole": "eval/return", "drawer-open": "eval/success_rate"}
 
 
+def test_the_stored_cpu_sweep_is_what_its_sweep_file_makes():
+    """results/cartpole_cpu/ holds the runs of configs/sweeps/cartpole_cpu.toml: rerun
+    over that folder, the sweep reuses each of them rather than refusing one whose
+    settings have changed since (the check a rerun makes before reusing a run)."""
+    grid = sweep.load(SWEEPS / "cartpole_cpu.toml")
+    stored = REPO / "results" / "cartpole_cpu" / "runs"
+    for spec in grid.runs:
+        sweep._same_config(stored / spec.task / spec.method, spec.config)  # raises if not
+
+
+def test_a_gt_run_is_reused_whatever_its_unused_teacher_settings(tmp_path):
+    """A GT-reward run has no teacher: its stored pebble/oracle sections do not decide
+    reuse; for a learned run they do."""
+    gt = cfg.resolve("cartpole", "gt", "cartpole_cpu", {})
+    cfg.save(cfg.apply(gt, {"pebble.queries_per_session": 7, "oracle.kind": "gt"}),
+             tmp_path / "config.json")
+    sweep._same_config(tmp_path, gt)
+    learned = cfg.resolve("cartpole", "learned", "cartpole_cpu", {})
+    cfg.save(cfg.apply(learned, {"pebble.queries_per_session": 7}), tmp_path / "config.json")
+    with pytest.raises(cfg.ConfigError, match="pebble.queries_per_session"):
+        sweep._same_config(tmp_path, learned)
+
+
 def test_a_vlm_backend_enables_the_vlm_methods(tmp_path):
     path = _write(tmp_path, """\
         tasks = ["cartpole"]

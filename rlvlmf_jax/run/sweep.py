@@ -240,8 +240,12 @@ def run(sweep: Sweep, out: Path | str, *, log=None) -> list[dict[str, Any]]:
 
 
 def _same_config(run_dir: Path, config: cfg.RunConfig) -> None:
+    """A finished run is reused only if it was made with ``config``: logging aside,
+    and the teacher and preference schedule aside for a GT-reward run, which has none
+    (its stored ``pebble``/``oracle`` sections are the preset's, unused)."""
+    unused = ("log.",) if config.reward == "learned" else ("log.", "pebble.", "oracle.")
     changed = cfg.diff(cfg.load(run_dir / "config.json"), config)
-    changed = [k for k in changed if not k.startswith("log.")]
+    changed = [k for k in changed if not k.startswith(unused)]
     if changed:
         raise cfg.ConfigError(f"{run_dir} holds a finished run with other settings "
                               f"({', '.join(changed[:4])}); use another --out")
