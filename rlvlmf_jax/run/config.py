@@ -36,6 +36,13 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 if not CONFIG_DIR.is_dir():  # an editable install: the repository's configs/
     CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 REWARDS = ("gt", "sparse", "learned")
+_LEARNED_ONLY = ("pebble.", "oracle.")
+
+
+def unused_by(reward: str) -> tuple[str, ...]:
+    """Key prefixes of the sections a run with this reward never reads: a GT or sparse
+    run has no teacher and no preference schedule (it stores the preset's, unused)."""
+    return () if reward == "learned" else _LEARNED_ONLY
 
 
 def config_dirs() -> list[Path]:

@@ -188,8 +188,8 @@ def _resolve(raw: dict, path: Path, seeds: int | None, extra: dict[str, Any]) ->
                 layers["oracle.kind"] = "mock-vlm"
             layers.update(per_method.get(name, {}))
             layers.update(extra)
-            if method.reward != "learned":  # the GT baselines have no teacher
-                layers = {k: v for k, v in layers.items() if not k.startswith(("oracle.", "pebble."))}
+            unused = cfg.unused_by(method.reward)  # the GT baselines have no teacher
+            layers = {k: v for k, v in layers.items() if not k.startswith(unused)}
             config = cfg.resolve(task, method.reward, presets.get(task), layers)
             runs.append(RunSpec(task, name, config))
     return Sweep(str(raw.get("title", path.stem)), tasks, methods, seeds, tuple(runs), metrics,
@@ -240,12 +240,11 @@ def run(sweep: Sweep, out: Path | str, *, log=None) -> list[dict[str, Any]]:
 
 
 def _same_config(run_dir: Path, config: cfg.RunConfig) -> None:
-    """A finished run is reused only if it was made with ``config``: logging aside,
-    and the teacher and preference schedule aside for a GT-reward run, which has none
-    (its stored ``pebble``/``oracle`` sections are the preset's, unused)."""
-    unused = ("log.",) if config.reward == "learned" else ("log.", "pebble.", "oracle.")
+    """A finished run is reused only if it was made with ``config``, logging and the
+    sections its reward never reads aside."""
+    ignored = ("log.", *cfg.unused_by(config.reward))
     changed = cfg.diff(cfg.load(run_dir / "config.json"), config)
-    changed = [k for k in changed if not k.startswith(unused)]
+    changed = [k for k in changed if not k.startswith(ignored)]
     if changed:
         raise cfg.ConfigError(f"{run_dir} holds a finished run with other settings "
                               f"({', '.join(changed[:4])}); use another --out")
