@@ -37,4 +37,8 @@ def test_rlvlmf_cartpole_learns_a_reward_from_gt_preferences():
     # pre-training and training ran one compiled chunk; the critic reset switched it
     # from the k-NN reward to the learned one
     assert algo.trainer.chunk_compiles == 1
+    # and every session's programs were compiled once (a weakly typed leaf of the
+    # initial state once made the second session compile them again)
+    for program in (algo.learn, algo.queries, algo.alignment):
+        assert program._cache_size() == 1, program
     assert not np.asarray(result.state.seeds.reward_params.pretraining).any()

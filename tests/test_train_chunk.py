@@ -24,7 +24,9 @@ def _reward_fn(params, t):
 
 
 def _reward_init(key):
-    return {"w": jax.random.uniform(key, ()), "b": jnp.float32(0.25)}
+    # "b" is weakly typed, as a Python scalar is: init must fix its type, or the chunk
+    # that returns it strongly typed would be traced a second time
+    return {"w": jax.random.uniform(key, ()), "b": jnp.asarray(0.25)}
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +40,16 @@ def run():
         state, metrics = chunk(state)  # a retrace would fail here
         history.append(jax.device_get(metrics))
     return trainer, state, history
+
+
+def test_the_initial_state_has_no_weakly_typed_leaf():
+    trainer = Trainer(probes.WallProbe(horizon=7), SAC, TRAIN, reward_fn=_reward_fn,
+                      reward_init=_reward_init)
+    state = trainer.init(jax.random.PRNGKey(0), SEEDS)
+    assert jax.typeof(_reward_init(jax.random.PRNGKey(0))["b"]).weak_type  # the case under test
+    weak = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(state)
+            if jax.typeof(x).weak_type]
+    assert weak == []
 
 
 def test_counters_and_metric_shapes(run):

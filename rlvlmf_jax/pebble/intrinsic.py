@@ -24,7 +24,8 @@ class RunningMeanStd(struct.PyTreeNode):
 
     @classmethod
     def create(cls) -> RunningMeanStd:
-        return cls(jnp.zeros(()), jnp.ones(()), jnp.full((), 1e-4))
+        return cls(jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32),
+                   jnp.full((), 1e-4, jnp.float32))
 
     @property
     def std(self) -> jax.Array:

@@ -152,7 +152,8 @@ class Trainer:
         """The chunk compiled (ahead of time, once per state shape) for ``state``;
         call it as ``state, metrics = compiled(state)`` (``state`` is donated)."""
         leaves, treedef = jax.tree.flatten(state)
-        key = (treedef, tuple((x.shape, str(x.dtype), getattr(x, "sharding", None))
+        key = (treedef, tuple((x.shape, str(x.dtype), jax.typeof(x).weak_type,
+                               getattr(x, "sharding", None))
                               for x in leaves))  # a sharded state compiles its own
         if key not in self._compiled:
             self._compiled[key] = self._chunk_jit.lower(state).compile()
@@ -175,7 +176,7 @@ class Trainer:
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num_seeds))
         seeds = jax.vmap(self._init_seed)(keys)
         zero = jnp.zeros((), jnp.int32)
-        return TrainState(seeds=seeds, env_steps=zero, chunks=zero)
+        return strongly_typed(TrainState(seeds=seeds, env_steps=zero, chunks=zero))
 
     def _init_seed(self, key: jax.Array) -> SeedState:
         k_sac, k_env, k_loop, k_reward = jax.random.split(key, 4)
@@ -344,3 +345,10 @@ def _reduce(outs: dict[str, jax.Array], seeds: SeedState, per_iteration: int) ->
         "replay/size": seeds.replay.size.astype(jnp.float32),
     })
     return metrics
+
+
+def strongly_typed(tree: Any) -> Any:
+    """``tree`` with every leaf's dtype fixed (under ``jit``). A weakly typed leaf -- a
+    Python scalar's dtype -- turns strong once a program computes with it, and every
+    program that takes the state would then compile a second time for the new type."""
+    return jax.tree.map(lambda x: jnp.asarray(x, x.dtype), tree)
