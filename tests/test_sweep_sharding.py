@@ -22,40 +22,39 @@ overrides = json.loads(sys.argv[2])
 out = {}
 for mode in ("off", "auto"):
     os.environ["RLVLMF_SHARDING"] = mode
-    for reward in ("gt", "learned"):
-        config = cfg.resolve("cartpole", reward, None, overrides if reward == "learned"
-                             else {k: v for k, v in overrides.items()
-                                   if not k.startswith(("pebble.", "oracle."))})
-        result = train(config, f"{sys.argv[1]}/{mode}-{reward}")
-        actor = jax.tree.leaves(result.state.seeds.sac.actor_params)
-        out[f"{mode}/{reward}"] = {
-            "where": sharding.describe(result.state),
-            "eval": {k: v.tolist() for k, v in result.final_eval.items()},
-            "actor": [float(abs(x).sum()) for x in jax.device_get(actor)[0]]}
+    result = train(cfg.resolve("cartpole", "learned", None, overrides), f"{sys.argv[1]}/{mode}")
+    actor = jax.tree.leaves(result.state.seeds.sac.actor_params)
+    reward = jax.tree.leaves(result.state.seeds.reward_params.reward.params)
+    out[mode] = {
+        "where": sharding.describe(result.state),
+        "eval": {k: v.tolist() for k, v in result.final_eval.items()},
+        "actor": [float(abs(x).sum()) for x in jax.device_get(actor)[0]],
+        "reward": [float(abs(x).sum()) for x in jax.device_get(reward)[0]]}
 print("RESULT " + json.dumps(out))
 """
 
 
 @pytest.mark.slow
 def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides):
-    """4 seeds over 4 CPU devices vs the same 4 seeds on one device (GT and RL-VLM-F)."""
+    """RL-VLM-F, 4 seeds over 4 CPU devices vs the same 4 seeds on one device. Its chunk
+    is the GT runs' chunk with a learned reward, so this run covers both; the reward
+    side (labels, fit, relabelling) is checked through the reward model's parameters."""
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} "
                "--xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu")
     overrides = dict(tiny_overrides, seeds=4)
-    # the timeout only guards against a hang: four runs compile from scratch in the child
-    # (10 min alone on the 2-core CI machine, over 15 min beside another pytest worker)
+    # the timeout only guards against a hang: two runs compile from scratch in the child
     proc = subprocess.run([sys.executable, "-c", _CHILD, str(tmp_path), json.dumps(overrides)],
                           env=env, capture_output=True, text=True, timeout=2400, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
     res = json.loads(line[len("RESULT "):])
-    for reward in ("gt", "learned"):
-        off, on = res[f"off/{reward}"], res[f"auto/{reward}"]
-        assert off["where"] == "1 x cpu" and on["where"] == "4 x cpu"
-        assert on["eval"].keys() == off["eval"].keys()
-        for key in off["eval"]:
-            np.testing.assert_allclose(on["eval"][key], off["eval"][key], rtol=1e-4,
-                                       atol=1e-4, err_msg=f"{reward} {key}")
-        np.testing.assert_allclose(on["actor"], off["actor"], rtol=1e-4)
-        assert all(math.isfinite(x) for x in on["actor"])
+    off, on = res["off"], res["auto"]
+    assert off["where"] == "1 x cpu" and on["where"] == "4 x cpu"
+    assert on["eval"].keys() == off["eval"].keys()
+    for key in off["eval"]:
+        np.testing.assert_allclose(on["eval"][key], off["eval"][key], rtol=1e-4, atol=1e-4,
+                                   err_msg=key)
+    for part in ("actor", "reward"):
+        np.testing.assert_allclose(on[part], off[part], rtol=1e-4, err_msg=part)
+        assert all(math.isfinite(x) for x in on[part])

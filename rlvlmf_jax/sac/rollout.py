@@ -69,6 +69,27 @@ def env_step(
     return nxt, t._replace(reward=reward_fn(reward_params, t).astype(jnp.float32))
 
 
+def transition_example(task: Any, env: State) -> Transition:
+    """The shapes of one (unbatched) transition that :func:`env_step` makes from
+    environments shaped like ``env`` (leaves ``[N, ...]``, arrays or shapes). Read off
+    the state, not traced through a step: tracing the physics and a learned reward's
+    renderer only to learn these shapes cost every run seconds."""
+    one = lambda shape, dtype=jnp.float32: jax.ShapeDtypeStruct(tuple(shape), dtype)  # noqa: E731
+    scalar = one(())
+    frame = jax.eval_shape(jax.vmap(task.frame_state), env)
+    return Transition(
+        obs=one(env.obs.shape[1:], env.obs.dtype),
+        action=one((task.action_size,)),
+        reward=scalar,
+        gt_reward=one((), env.reward.dtype),
+        success=scalar,
+        next_obs=one(env.obs.shape[1:], env.obs.dtype),
+        terminated=one((), env.done.dtype),
+        truncated=scalar,
+        next_frame=jax.tree.map(lambda x: one(x.shape[1:], x.dtype), frame),
+    )
+
+
 def reset_keys(key: jax.Array, n: int) -> jax.Array:
     return jax.random.split(key, n)
 

@@ -187,16 +187,10 @@ class Trainer:
         env_shape = jax.eval_shape(jax.vmap(task.reset), rollout.reset_keys(k_env, n))
         env = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), env_shape)
         reward_params = self.reward_init(k_reward)
-        _, example = jax.eval_shape(
-            lambda e: rollout.env_step(
-                task, self.reward_fn, reward_params, e, jnp.zeros((n, task.action_size))
-            ),
-            env_shape,
-        )
-        example = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), example)
         return SeedState(
             sac=sac,
-            replay=replay.init(example, self.config.buffer_capacity),
+            replay=replay.init(rollout.transition_example(task, env_shape),
+                               self.config.buffer_capacity),
             env=env,
             done=jnp.ones((n,), bool),
             episode_return=jnp.zeros((n,), jnp.float32),
