@@ -31,17 +31,17 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # pytest-xdist runs the suite on every core (pyproject.toml: -n auto --dist loadscope),
 # one test module per worker at a time. Modules are handed out in collection order, so
 # the longest go first and the workers finish together instead of one waiting on the
-# tiny sweep at the end. Seconds in one process on the 2-core CI machine, empty XLA
-# cache (2026-12-16); a module missing from the list only runs later, never wrongly.
+# tiny sweep at the end. Seconds beside a second worker on the 2-core CI machine, empty
+# XLA cache (2026-12-17); a module missing from the list only runs later, never wrongly.
 LONGEST_FIRST = (
-    "test_sweep.py",  # ~870 s: the tiny sweep, VLM-Score
-    "test_sweep_sharding.py",  # ~600 s
-    "test_learned_run.py",  # ~560 s
-    "test_metaworld.py",  # ~260 s
-    "test_train_cartpole.py",  # ~120 s
-    "test_train_kill.py",  # ~90 s
-    "test_deformable_cloth.py",  # ~90 s
-    "test_deformable_water.py",  # ~80 s
+    "test_sweep.py",  # ~480 s: the tiny sweep, VLM-Score
+    "test_sweep_sharding.py",  # ~280 s
+    "test_learned_run.py",  # ~380 s
+    "test_metaworld.py",  # ~150 s
+    "test_train_cartpole.py",  # ~85 s
+    "test_train_kill.py",  # ~60 s
+    "test_deformable_cloth.py",  # ~70 s
+    "test_deformable_water.py",  # ~45 s
 )
 
 
