@@ -52,17 +52,18 @@ def test_the_initial_state_has_no_weakly_typed_leaf():
     assert weak == []
 
 
-@pytest.mark.parametrize("task_name", ["probe", "cartpole"])
+@pytest.mark.parametrize("task_name", ["probe", "cartpole", "drawer-open", "pass-water"])
 def test_transition_example_is_the_shape_of_a_step(task_name):
     """The replay buffer is allocated from shapes read off the state; they must be
-    exactly what a traced step produces (with a reward function that renders)."""
+    exactly what a traced step produces (whatever its reward function)."""
     from rlvlmf_jax import envs
 
     task = probes.WallProbe(horizon=7) if task_name == "probe" else envs.make(task_name)
     env = jax.eval_shape(jax.vmap(task.reset), rollout.reset_keys(jax.random.PRNGKey(0), 3))
     params = jax.eval_shape(_reward_init, jax.random.PRNGKey(0))
     _, stepped = jax.eval_shape(
-        lambda e, p: rollout.env_step(task, _reward_fn, p, e, jnp.zeros((3, task.action_size))),
+        lambda e, p: rollout.env_step(task, lambda p, t: p["w"] * t.gt_reward + p["b"], p, e,
+                                      jnp.zeros((3, task.action_size))),
         env, params)
     expected = jax.tree.map(lambda x: (x.shape[1:], x.dtype), stepped)
     assert jax.tree.map(lambda x: (x.shape, x.dtype),

@@ -84,7 +84,7 @@ def transition_example(task: Any, env: State) -> Transition:
         gt_reward=one((), env.reward.dtype),
         success=scalar,
         next_obs=one(env.obs.shape[1:], env.obs.dtype),
-        terminated=one((), env.done.dtype),
+        terminated=one((), jnp.result_type(env.done.dtype, jnp.float32)),
         truncated=scalar,
         next_frame=jax.tree.map(lambda x: one(x.shape[1:], x.dtype), frame),
     )
