@@ -42,10 +42,9 @@ def run():
     return trainer, state, history
 
 
-def test_the_initial_state_has_no_weakly_typed_leaf():
-    trainer = Trainer(probes.WallProbe(horizon=7), SAC, TRAIN, reward_fn=_reward_fn,
-                      reward_init=_reward_init)
-    state = trainer.init(jax.random.PRNGKey(0), SEEDS)
+def test_the_initial_state_has_no_weakly_typed_leaf(run):
+    trainer, _, _ = run
+    state = trainer.init(jax.random.PRNGKey(0), SEEDS)  # the fixture's compiled init
     assert jax.typeof(_reward_init(jax.random.PRNGKey(0))["b"]).weak_type  # the case under test
     weak = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(state)
             if jax.typeof(x).weak_type]

@@ -74,7 +74,9 @@ def transition_example(task: Any, env: State) -> Transition:
     environments shaped like ``env`` (leaves ``[N, ...]``, arrays or shapes). Read off
     the state, not traced through a step: tracing the physics and a learned reward's
     renderer only to learn these shapes cost every run seconds."""
-    one = lambda shape, dtype=jnp.float32: jax.ShapeDtypeStruct(tuple(shape), dtype)  # noqa: E731
+    def one(shape, dtype=jnp.float32):
+        return jax.ShapeDtypeStruct(tuple(shape), dtype)
+
     scalar = one(())
     frame = jax.eval_shape(jax.vmap(task.frame_state), env)
     return Transition(
