@@ -33,6 +33,22 @@ from mujoco import mjx
 from rlvlmf_jax.render import Renderer
 
 
+# MJX's functions, jitted once at module level with the model as an argument. Every
+# program that steps, resets or draws a task (the training chunk, evaluation, reward
+# relabelling, the analysis rollouts), and every task built from an equal model, then
+# reuses one trace of each instead of tracing MJX again: a vmapped MetaWorld step takes
+# 6 s to trace on the 2-core CPU, then 0.03 s (2026-12-17). XLA inlines the calls, so
+# the compiled programs are those of calling MJX directly.
+@functools.partial(jax.jit, static_argnums=2)
+def physics_steps(model: mjx.Model, data: mjx.Data, n_substeps: int) -> mjx.Data:
+    """``n_substeps`` calls of ``mjx.step``."""
+    return jax.lax.fori_loop(0, n_substeps, lambda _, d: mjx.step(model, d), data)
+
+
+kinematics = jax.jit(mjx.kinematics)
+forward = jax.jit(mjx.forward)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class FrameState:
@@ -112,9 +128,7 @@ class Task(Env):
         # state's types and forcing a retrace on the next call.
         action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
         data = self._apply_action(state.pipeline_state, action)
-        data = jax.lax.fori_loop(
-            0, self.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data
-        )
+        data = physics_steps(self.mjx_model, data, self.n_substeps)
         steps = state.info["steps"] + 1
         terminated = self._terminated(data)
         truncated = (steps >= self.horizon) & ~terminated
@@ -145,7 +159,7 @@ class Task(Env):
         data = mjx.make_data(self.mjx_model).replace(
             qpos=frame.qpos, mocap_pos=frame.mocap_pos, mocap_quat=frame.mocap_quat
         )
-        data = mjx.kinematics(self.mjx_model, data)
+        data = kinematics(self.mjx_model, data)
         return mjx.camlight(self.mjx_model, data)
 
     def renderer(
@@ -199,7 +213,7 @@ class Task(Env):
         ``mjx.kinematics`` instead: reset then compiles in seconds rather than as long as
         a step (the first ``step`` runs the full forward pass anyway).
         """
-        return mjx.forward(self.mjx_model, data)
+        return forward(self.mjx_model, data)
 
     def _reset_qpos_qvel(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
         raise NotImplementedError

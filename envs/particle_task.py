@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from brax.envs.base import State
 from rlvlmf_jax._mjx import mjx
 
-from rlvlmf_jax.envs.base import Task
+from rlvlmf_jax.envs.base import Task, kinematics
 
 
 class ParticleTask(Task):
@@ -82,7 +82,7 @@ class ParticleTask(Task):
     def scene_data(self, mocap_pos: jax.Array) -> mjx.Data:
         """MJX data of the rigid scene with its mocap bodies at ``mocap_pos`` (posed only)."""
         data = mjx.make_data(self.mjx_model).replace(mocap_pos=mocap_pos)
-        data = mjx.kinematics(self.mjx_model, data)
+        data = kinematics(self.mjx_model, data)
         return mjx.camlight(self.mjx_model, data)
 
     def render(self, frames: Any, size: int | None = None, *, show_hidden: bool = False,

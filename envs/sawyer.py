@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import State
 from mujoco import mjx
-from rlvlmf_jax.envs.base import Task
+from rlvlmf_jax.envs.base import Task, kinematics
 
 HAND_LOW = np.array([-0.5, 0.40, 0.05])  # MetaWorld's hand_low = mocap_low for all three
 HAND_HIGH = np.array([0.5, 1.0, 0.5])
@@ -126,7 +126,7 @@ class SawyerTask(Task):
     def _forward_initial(self, data: mjx.Data) -> mjx.Data:
         """Kinematics only: everything reset reports is positions, and it compiles in a
         fraction of a full forward pass (the first step runs one anyway)."""
-        return mjx.kinematics(self.mjx_model, data)
+        return kinematics(self.mjx_model, data)
 
     def _apply_action(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
         target = data.mocap_pos[0] + action[:3] * ACTION_SCALE
@@ -140,7 +140,7 @@ class SawyerTask(Task):
         ``mjx.step`` the positions in the data are one substep old), and frame stacking:
         the old current frame moves to obs[18:36]."""
         new = super().step(state, action)
-        data = mjx.kinematics(self.mjx_model, new.pipeline_state)
+        data = kinematics(self.mjx_model, new.pipeline_state)
         obs = jnp.concatenate([self._frame(data), state.obs[:18], self._goal_obs(data)])
         info = {
             **new.info,

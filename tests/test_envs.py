@@ -95,6 +95,30 @@ def test_step_traces_once_for_new_keys_and_policies(rollout):
     rollout(1, **BALANCE)  # raises if the rollout program is traced again
 
 
+def test_programs_and_tasks_share_one_trace_of_the_mjx_step(monkeypatch):
+    """``envs.base.physics_steps`` is jitted at module level with the model as an
+    argument: two programs (one a ``scan``) over two tasks built from the same scene
+    trace ``mjx.step`` once between them."""
+    from mujoco import mjx
+
+    from rlvlmf_jax.envs import base
+
+    traced = []
+    real_step = mjx.step
+    monkeypatch.setattr(mjx, "step", lambda m, d: traced.append(1) or real_step(m, d))
+    base.physics_steps.clear_cache()
+    a, b = envs.make("cartpole"), envs.make("cartpole")
+    state = jax.eval_shape(a.reset, jax.random.key(0))
+    action = jnp.zeros((1,))
+
+    def two_steps(s):
+        return jax.lax.scan(lambda s, _: (b.step(s, action), None), s, None, length=2)[0]
+
+    jax.eval_shape(a.step, state, action)
+    jax.eval_shape(two_steps, state)
+    assert len(traced) == 1
+
+
 def test_deterministic_for_fixed_key(rollout):
     a, b, c = rollout(3), rollout(3), rollout(4)
     chex.assert_trees_all_equal(a, b)
