@@ -51,15 +51,14 @@ def test_the_initial_state_has_no_weakly_typed_leaf(run):
     assert weak == []
 
 
-def test_the_initial_state_compiled_for_speed_is_the_default_compiles_up_to_rounding(run):
-    """``Trainer.init`` is a ``jit_once`` program (XLA optimisation level 0): the
-    same state as XLA's default compile gives, to float rounding (the truncated
-    normal's inverse erf turns a last-bit difference into ~3e-6 relative)."""
-    trainer, _, _ = run
-    key = jax.random.PRNGKey(0)
-    fast = jax.device_get(trainer.init(key, SEEDS))
-    default = jax.device_get(jax.jit(trainer._init, static_argnums=1)(key, SEEDS))
-    chex.assert_trees_all_close(fast, default, rtol=1e-5, atol=1e-6)
+def test_evaluation_compiled_for_speed_is_the_default_compile_up_to_rounding(run):
+    """``Trainer.evaluate_jit`` is a ``jit_fast_compile`` program (XLA optimisation
+    level 0 on the CPU): the per-seed evaluation XLA's default compile gives."""
+    trainer, state, _ = run
+    key = jax.random.PRNGKey(3)
+    fast = trainer.evaluate_jit(state.seeds.sac, key, 4, "random")
+    default = jax.jit(trainer.evaluate, static_argnums=(2, 3))(state.seeds.sac, key, 4, "random")
+    chex.assert_trees_all_close(fast, default, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("task_name", ["probe", "cartpole", "drawer-open", "pass-water"])
@@ -193,12 +192,14 @@ def test_unrolled_updates_compute_the_same_chunk(run):
         dataclasses.replace(TRAIN, update_unroll=0).validate()
 
 
-def test_init_also_runs_inside_another_trace(run):
-    """``jit_once`` programs nest in ``eval_shape`` and ``jit`` (JAX refuses compiler
-    options there): the run directory's abstract state is built that way."""
-    trainer, _, _ = run
-    key = jax.random.PRNGKey(0)
-    shapes = jax.eval_shape(lambda k: trainer.init(k, SEEDS), key)
-    nested = jax.jit(lambda k: trainer.init(k, SEEDS).seeds.sac.log_alpha)(key)
-    np.testing.assert_array_equal(nested, trainer.init(key, SEEDS).seeds.sac.log_alpha)
-    assert jax.tree.structure(shapes) == jax.tree.structure(trainer.init(key, SEEDS))
+def test_evaluation_also_runs_inside_another_trace(run):
+    """``jit_fast_compile`` programs nest in ``eval_shape`` and ``jit``, where JAX
+    refuses compiler options."""
+    trainer, state, _ = run
+    key = jax.random.PRNGKey(3)
+    top = trainer.evaluate_jit(state.seeds.sac, key, 4, "random")
+    nested = jax.jit(lambda s, k: trainer.evaluate_jit(s, k, 4, "random"))(state.seeds.sac, key)
+    shapes = jax.eval_shape(lambda s, k: trainer.evaluate_jit(s, k, 4, "random"),
+                            state.seeds.sac, key)
+    chex.assert_trees_all_close(nested, top, rtol=1e-5, atol=1e-5)
+    assert jax.tree.map(lambda x: x.shape, shapes) == jax.tree.map(lambda x: x.shape, top)

@@ -29,7 +29,6 @@ from typing import Any
 import jax
 import numpy as np
 
-from rlvlmf_jax._compile import jit_once
 from rlvlmf_jax import reward as rwd
 from rlvlmf_jax.oracle.base import Oracle
 from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram, check_schedule
@@ -82,7 +81,7 @@ class RLVLMF:
         self.refresh = jax.jit(self.program.refresh_intrinsic, donate_argnums=0)
         self.learn = jax.jit(self.program.learn, donate_argnums=0)
         self.queries = jax.jit(self.program.queries)
-        self.reset_critic = jit_once(self.program.reset_critic, donate_argnums=0)
+        self.reset_critic = jax.jit(self.program.reset_critic, donate_argnums=0)
         self.alignment = jax.jit(self._alignment)
 
     @property

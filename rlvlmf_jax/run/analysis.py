@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rlvlmf_jax._compile import jit_once
+from rlvlmf_jax._compile import jit_fast_compile
 from rlvlmf_jax import reward as rwd
 
 BINS = 10
@@ -103,7 +103,7 @@ def trajectory(task: Any, key: jax.Array) -> tuple[Any, str]:
     module = importlib.import_module(type(task).__module__)
     expert: Callable | None = getattr(module, "expert_policy", None)
 
-    @jit_once
+    @jit_fast_compile
     def run(key):
         k_reset, k_act = jax.random.split(key)
         state = task.reset(k_reset)
@@ -157,7 +157,8 @@ def write_analysis(run_dir: Path, algo: Any, state: Any, key: jax.Array,
 
     params = jax.tree.map(lambda x: x[0], state.seeds.reward_params)
     frames, policy = trajectory(algo.task, jax.random.fold_in(key, _TRAJECTORY_TAG))
-    score = jit_once(lambda p, f: (algo.program.frame_reward(p, f), algo.program.progress(f)))
+    score = jit_fast_compile(
+        lambda p, f: (algo.program.frame_reward(p, f), algo.program.progress(f)))
     reward, progress = jax.device_get(score(params, frames))
     along = {"reward": np.asarray(reward), "progress": np.asarray(progress), "policy": policy}
     along["spearman"] = rwd.spearman(along["reward"], along["progress"])

@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from rlvlmf_jax._compile import jit_once
+from rlvlmf_jax._compile import jit_fast_compile
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop
 from rlvlmf_jax.run.checkpoint import Checkpointer
@@ -77,7 +77,7 @@ def episode_frames(
     one = jax.tree.map(lambda x: x[seed_index], sac)
     key = jax.random.fold_in(loop.eval_key(config, step), seed_index)
     task = trainer.eval_task(config.eval.initial_states)
-    rollout_fn = jit_once(lambda s, k: rollout.eval_rollout(task, s, k, episodes, True))
+    rollout_fn = jit_fast_compile(lambda s, k: rollout.eval_rollout(task, s, k, episodes, True))
     r = rollout_fn(one, key)
     size = size or getattr(task, "vlm_image_size", 128)
     try:

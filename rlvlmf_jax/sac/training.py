@@ -32,7 +32,7 @@ import jax.numpy as jnp
 from brax.envs.base import State
 from flax import struct
 
-from rlvlmf_jax._compile import jit_once
+from rlvlmf_jax._compile import jit_fast_compile
 from rlvlmf_jax.sac import learner, replay, rollout
 from rlvlmf_jax.sac.config import SACConfig
 from rlvlmf_jax.sac.replay import ReplayBuffer, RewardFn
@@ -144,10 +144,10 @@ class Trainer:
         self.config = train_config
         self.reward_fn = reward_fn
         self.reward_init = reward_init or (lambda key: ())
-        self._init_jit = jit_once(self._init, static_argnums=1)
+        self._init_jit = jax.jit(self._init, static_argnums=1)
         self._chunk_jit = jax.jit(self.chunk, donate_argnums=0)
         self._compiled: dict[Any, Any] = {}
-        self.evaluate_jit = jax.jit(self.evaluate, static_argnums=(2, 3))
+        self.evaluate_jit = jit_fast_compile(self.evaluate, static_argnums=(2, 3))
 
     def compiled_chunk(self, state: TrainState):
         """The chunk compiled (ahead of time, once per state shape) for ``state``;
