@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rlvlmf_jax._compile import jit_fast_compile
 from rlvlmf_jax import reward as rwd
+from rlvlmf_jax._compile import jit_fast_compile
 
 BINS = 10
 _TRAJECTORY_TAG = 0xA11C
