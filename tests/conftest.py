@@ -6,6 +6,8 @@ program's HLO, lets the second one load instead of compiling.
 """
 
 import os
+import subprocess
+import sys
 import tempfile
 import tomllib
 from pathlib import Path
@@ -58,3 +60,32 @@ TINY_SWEEP = Path(__file__).resolve().parents[1] / "configs" / "sweeps" / "tiny_
 def tiny_overrides() -> dict:
     """The tiny CPU sweep's ``[overrides]``: the budgets of the sweep and sharding tests."""
     return dict(tomllib.loads(TINY_SWEEP.read_text())["overrides"])
+
+
+# XLA's backend optimisation level 0 (LLVM barely optimising) compiles our programs
+# ~3x faster on a CPU and runs them ~3x slower. It pays only where a test is nearly all
+# compile: the tiny sweep and the sharded-seeds runs check plumbing and equalities, not
+# learning (the full suite at level 0: those two 321 s -> 234 s and 324 s -> 234 s, but
+# the RL-VLM-F learning test 250 s -> 800 s; 2-core machine, 2026-12-17). The level is
+# fixed when a process starts XLA, so those tests run their programs in a child process.
+PLUMBING_XLA_FLAGS = "--xla_backend_optimization_level=0"
+
+
+def run_plumbing_child(args: list[str], *, cwd: Path, xla_flags: str = "",
+                       timeout: float = 2400) -> subprocess.CompletedProcess:
+    """``python ARGS`` in a child process compiled for speed (see above), CPU only, with
+    the caller's XLA flags; raises with the child's stderr tail if it fails. The
+    timeout only guards against a hang."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} {PLUMBING_XLA_FLAGS} {xla_flags}".strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, *args], env=env, capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope="session")
+def plumbing_child():
+    """:func:`run_plumbing_child`, for tests (conftest is not importable under
+    ``--import-mode=importlib``)."""
+    return run_plumbing_child

@@ -152,9 +152,13 @@ def test_vlm_score_run_regresses_perfect_scores(tmp_path, tiny_overrides):
 
 
 @pytest.mark.slow
-def test_tiny_sweep_writes_every_output_and_the_table_matches_the_runs(tmp_path, capsys):
+def test_tiny_sweep_writes_every_output_and_the_table_matches_the_runs(tmp_path, capsys,
+                                                                      plumbing_child):
+    """The sweep from the command line in a child process compiled for speed (plumbing,
+    not learning: conftest.PLUMBING_XLA_FLAGS); the rerun in this process."""
     out = tmp_path / "sweep"
-    assert main(["sweep", str(SWEEPS / "tiny_cpu.toml"), "--out", str(out)]) == 0
+    plumbing_child(["-m", "rlvlmf_jax.cli", "sweep", str(SWEEPS / "tiny_cpu.toml"),
+                    "--out", str(out)], cwd=tmp_path)
     for name in ("index.md", "results.md", "results.csv", "curves.csv", "sweep.json",
                  "learning_curves.png", "label_accuracy_cartpole.png",
                  "label_accuracy_drawer-open.png", "reward_alignment_drawer-open.png"):

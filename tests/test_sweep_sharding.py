@@ -4,9 +4,6 @@ pytest-xdist can run it beside the tiny sweep of tests/test_sweep.py."""
 
 import json
 import math
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -35,18 +32,13 @@ print("RESULT " + json.dumps(out))
 
 
 @pytest.mark.slow
-def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides):
+def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides, plumbing_child):
     """RL-VLM-F, 4 seeds over 4 CPU devices vs the same 4 seeds on one device. Its chunk
     is the GT runs' chunk with a learned reward, so this run covers both; the reward
     side (labels, fit, relabelling) is checked through the reward model's parameters."""
-    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} "
-               "--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu")
     overrides = dict(tiny_overrides, seeds=4)
-    # the timeout only guards against a hang: two runs compile from scratch in the child
-    proc = subprocess.run([sys.executable, "-c", _CHILD, str(tmp_path), json.dumps(overrides)],
-                          env=env, capture_output=True, text=True, timeout=2400, cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = plumbing_child(["-c", _CHILD, str(tmp_path), json.dumps(overrides)],
+                          cwd=tmp_path, xla_flags="--xla_force_host_platform_device_count=4")
     line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
     res = json.loads(line[len("RESULT "):])
     off, on = res["off"], res["auto"]
