@@ -71,6 +71,34 @@ def test_relabel_rewrites_every_slot_after_wrap_around():
     np.testing.assert_array_equal(np.asarray(out.data.gt_reward), np.asarray(buf.data.gt_reward))
 
 
+def test_relabel_skips_the_blocks_past_the_filled_rows_even_under_vmap():
+    """Blocks starting at or past ``filled`` keep their rewards and never reach the
+    reward function (counted by a host callback), for one seed or vmapped seeds with
+    one unbatched bound; the rows before the bound are relabelled exactly."""
+    calls = []
+
+    def fn(params, t):
+        jax.debug.callback(lambda n: calls.append(int(n)), t.obs.shape[0])
+        return params["scale"] * t.obs[..., 0]
+
+    buf = replay.add(replay.init(_example(), 10), _transitions(0, 5))  # rows 0-4 of 10
+    buf = buf.replace(data=buf.data._replace(reward=jnp.full((10,), -7.0)))
+    relabel = jax.jit(replay.relabel, static_argnums=(1, 3))
+    out = jax.block_until_ready(relabel(buf, fn, {"scale": 2.0}, 4, buf.size))
+    assert calls == [4, 4]  # blocks at rows 0 and 4; the one at row 8 skipped
+    reward = np.asarray(out.data.reward)
+    np.testing.assert_allclose(reward[:8], 2.0 * np.asarray(buf.data.obs[:8, 0]))
+    np.testing.assert_array_equal(reward[8:], [-7.0, -7.0])
+
+    calls.clear()
+    seeds = jax.tree.map(lambda x: jnp.stack([x, x]), buf)
+    vmapped = jax.jit(jax.vmap(lambda b, n: replay.relabel(b, fn, {"scale": 2.0}, 4, n),
+                               in_axes=(0, None)))
+    out = jax.block_until_ready(vmapped(seeds, jnp.max(seeds.size)))
+    assert len(calls) == 2  # still two blocks: the skip stayed a branch, not a select
+    np.testing.assert_array_equal(np.asarray(out.data.reward), np.stack([reward, reward]))
+
+
 def test_to_batch_drops_truncation():
     t = _transitions(0, 3)._replace(terminated=jnp.array([0.0, 1.0, 0.0]))
     b = replay.to_batch(t)

@@ -231,10 +231,13 @@ class PebbleProgram:
               key: jax.Array) -> tuple[TrainState, dict]:
         """Stores a session's labels, fits the ensemble, relabels the whole replay."""
         keys = jax.random.split(key, state.seeds.sac.step.shape[0])
-        seeds, metrics = jax.vmap(self._learn_seed)(state.seeds, pairs, keys)
+        filled = jnp.max(state.seeds.replay.size)  # one bound for all seeds: see relabel
+        seeds, metrics = jax.vmap(self._learn_seed, in_axes=(0, 0, 0, None))(
+            state.seeds, pairs, keys, filled)
         return state.replace(seeds=seeds), metrics
 
-    def _learn_seed(self, seed: SeedState, pairs: preferences.LabelledPairs, key: jax.Array):
+    def _learn_seed(self, seed: SeedState, pairs: preferences.LabelledPairs, key: jax.Array,
+                    filled: jax.Array):
         c, params = self.config, seed.reward_params
         prefs = preferences.add(params.prefs, pairs)
         dataset = rwd.PreferenceDataset(
@@ -245,7 +248,8 @@ class PebbleProgram:
             params.reward, dataset, key, jnp.int32(c.reward_epochs),
             jnp.float32(c.acc_threshold), c.reward_batch)
         params = params.replace(reward=reward_state, prefs=prefs)
-        buffer = replay.relabel(seed.replay, self.learned_reward, params, c.relabel_chunk)
+        buffer = replay.relabel(seed.replay, self.learned_reward, params, c.relabel_chunk,
+                                filled)
         metrics = {**metrics, **preferences.label_accuracy(prefs)}
         return seed.replace(replay=buffer, reward_params=params), metrics
 

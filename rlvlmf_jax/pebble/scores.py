@@ -52,7 +52,8 @@ class ScoreProgram(PebbleProgram):
         label = jnp.full(prefs.label.shape + (2,), NO_SCORE, jnp.float32)
         return params.replace(prefs=prefs.replace(label=label))
 
-    def _learn_seed(self, seed: SeedState, pairs: preferences.LabelledPairs, key: jax.Array):
+    def _learn_seed(self, seed: SeedState, pairs: preferences.LabelledPairs, key: jax.Array,
+                    filled: jax.Array):
         c, params = self.config, seed.reward_params
         prefs = preferences.add(params.prefs, pairs)
         # [C, 2, ...] -> [2C, ...]: image 2i is frames_0[i], 2i+1 is frames_1[i]
@@ -69,7 +70,8 @@ class ScoreProgram(PebbleProgram):
             params.reward, dataset, key, jnp.int32(c.reward_epochs),
             jnp.float32(c.acc_threshold), c.reward_batch)
         params = params.replace(reward=reward_state, prefs=prefs)
-        buffer = replay.relabel(seed.replay, self.learned_reward, params, c.relabel_chunk)
+        buffer = replay.relabel(seed.replay, self.learned_reward, params, c.relabel_chunk,
+                                filled)
         implied = prefs.replace(label=as_preferences(prefs.label))
         metrics = {**metrics, **preferences.label_accuracy(implied),
                    "labels/scored_images": usable.sum(dtype=jnp.int32)}

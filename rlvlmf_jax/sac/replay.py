@@ -92,24 +92,39 @@ rewards the learner trains on."""
 
 
 def relabel(
-    buffer: ReplayBuffer, reward_fn: RewardFn, reward_params: Any, block_size: int = 4096
+    buffer: ReplayBuffer, reward_fn: RewardFn, reward_params: Any, block_size: int = 4096,
+    filled: jax.Array | int | None = None,
 ) -> ReplayBuffer:
     """Recomputes the ``reward`` slot of every stored transition with ``reward_fn``.
 
-    Works through the whole capacity in blocks of ``block_size`` (a ``lax.map``), so a
-    wrapped-around buffer is relabelled everywhere; unused slots get a reward too,
-    which is harmless because ``sample`` never reads them.
+    Works through the capacity in blocks of ``block_size`` (a ``lax.map``), so a
+    wrapped-around buffer is relabelled everywhere. ``filled`` (default: the capacity)
+    bounds the rows in use: blocks starting at or past it keep their old rewards
+    without calling ``reward_fn``, which ``sample`` never reads there. A buffer fills
+    from row 0, so ``buffer.size`` is such a bound; under ``vmap`` pass one that is not
+    batched (the largest size over seeds), else the skip becomes a select that runs
+    ``reward_fn`` on every block anyway. A re-rendering image reward early in a run
+    then draws only what is stored (the README's CartPole: 20,000 frames over five
+    sessions instead of 50,000).
     """
     capacity = buffer.capacity
     block = max(1, min(block_size, capacity))
     n_blocks = -(-capacity // block)
     pad = n_blocks * block - capacity
+    dtype = buffer.data.reward.dtype
+    filled = capacity if filled is None else filled
 
     def blocks(x):
         x = jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]) if pad else x
         return x.reshape((n_blocks, block) + x.shape[1:])
 
-    chunks = jax.tree.map(blocks, buffer.data)
-    rewards = jax.lax.map(lambda t: reward_fn(reward_params, t), chunks)
-    rewards = rewards.reshape(-1)[:capacity].astype(buffer.data.reward.dtype)
+    def one_block(args):
+        start, t = args
+        return jax.lax.cond(start < filled,
+                            lambda: reward_fn(reward_params, t).astype(dtype),
+                            lambda: t.reward)
+
+    starts = jnp.arange(n_blocks, dtype=jnp.int32) * block
+    rewards = jax.lax.map(one_block, (starts, jax.tree.map(blocks, buffer.data)))
+    rewards = rewards.reshape(-1)[:capacity]
     return buffer.replace(data=buffer.data._replace(reward=rewards))
