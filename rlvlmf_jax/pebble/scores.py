@@ -61,8 +61,8 @@ class ScoreProgram(PebbleProgram):
                             self.images(prefs.frames_1, c.image_size)], axis=1)
         images = images.reshape((-1,) + images.shape[2:])
         score = prefs.label.reshape(-1)
-        filled = jnp.repeat(jnp.arange(prefs.capacity) < prefs.count, 2)
-        usable = filled & (score >= 0)
+        stored = jnp.repeat(jnp.arange(prefs.capacity) < prefs.count, 2)
+        usable = stored & (score >= 0)
         order = jnp.argsort(~usable, stable=True)  # scored images first, as fit expects
         dataset = rwd.ScoreDataset(frames=images[order], score=jnp.clip(score[order], 0, 1),
                                    count=usable.sum(dtype=jnp.int32))
