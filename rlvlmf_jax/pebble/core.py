@@ -230,15 +230,19 @@ class PebbleProgram:
     def learn(self, state: TrainState, pairs: preferences.LabelledPairs,
               key: jax.Array) -> tuple[TrainState, dict]:
         """Stores a session's labels, fits the ensemble, relabels the whole replay."""
-        keys = jax.random.split(key, state.seeds.sac.step.shape[0])
-        filled = jnp.max(state.seeds.replay.size)  # one bound for all seeds: see relabel
-        seeds, metrics = jax.vmap(self._learn_seed, in_axes=(0, 0, 0, None))(
-            state.seeds, pairs, keys, filled)
-        return state.replace(seeds=seeds), metrics
+        seeds = state.seeds
+        keys = jax.random.split(key, seeds.sac.step.shape[0])
+        params, metrics = jax.vmap(self._fit_seed)(seeds.reward_params, pairs, keys)
+        filled = jnp.max(seeds.replay.size)  # one bound for all seeds: see replay.relabel
+        buffers = jax.vmap(lambda b, p: replay.relabel(b, self.learned_reward, p,
+                                                       self.config.relabel_chunk, filled))(
+            seeds.replay, params)
+        return state.replace(seeds=seeds.replace(replay=buffers, reward_params=params)), metrics
 
-    def _learn_seed(self, seed: SeedState, pairs: preferences.LabelledPairs, key: jax.Array,
-                    filled: jax.Array):
-        c, params = self.config, seed.reward_params
+    def _fit_seed(self, params: PebbleParams, pairs: preferences.LabelledPairs,
+                  key: jax.Array) -> tuple[PebbleParams, dict]:
+        """One seed's labels stored and its ensemble fitted to all of them."""
+        c = self.config
         prefs = preferences.add(params.prefs, pairs)
         dataset = rwd.PreferenceDataset(
             frames_0=self.images(prefs.frames_0, c.image_size),
@@ -247,11 +251,8 @@ class PebbleProgram:
         reward_state, metrics = rwd.fit_loop(
             params.reward, dataset, key, jnp.int32(c.reward_epochs),
             jnp.float32(c.acc_threshold), c.reward_batch)
-        params = params.replace(reward=reward_state, prefs=prefs)
-        buffer = replay.relabel(seed.replay, self.learned_reward, params, c.relabel_chunk,
-                                filled)
         metrics = {**metrics, **preferences.label_accuracy(prefs)}
-        return seed.replace(replay=buffer, reward_params=params), metrics
+        return params.replace(reward=reward_state, prefs=prefs), metrics
 
     def queries(self, state: TrainState, key: jax.Array) -> QueryBatch:
         keys = jax.random.split(key, state.seeds.sac.step.shape[0])

@@ -25,10 +25,8 @@ import numpy as np
 
 from rlvlmf_jax import reward as rwd
 from rlvlmf_jax.pebble import preferences
-from rlvlmf_jax.pebble.core import PebbleProgram
+from rlvlmf_jax.pebble.core import PebbleParams, PebbleProgram
 from rlvlmf_jax.pebble.labelling import LabelPipeline, Session
-from rlvlmf_jax.sac import replay
-from rlvlmf_jax.sac.training import SeedState
 
 NO_SCORE = -1.0  # stored for an image whose score did not come back
 
@@ -52,9 +50,10 @@ class ScoreProgram(PebbleProgram):
         label = jnp.full(prefs.label.shape + (2,), NO_SCORE, jnp.float32)
         return params.replace(prefs=prefs.replace(label=label))
 
-    def _learn_seed(self, seed: SeedState, pairs: preferences.LabelledPairs, key: jax.Array,
-                    filled: jax.Array):
-        c, params = self.config, seed.reward_params
+    def _fit_seed(self, params: PebbleParams, pairs: preferences.LabelledPairs,
+                  key: jax.Array) -> tuple[PebbleParams, dict]:
+        """One seed's scores stored and its ensemble regressed to all of them."""
+        c = self.config
         prefs = preferences.add(params.prefs, pairs)
         # [C, 2, ...] -> [2C, ...]: image 2i is frames_0[i], 2i+1 is frames_1[i]
         images = jnp.stack([self.images(prefs.frames_0, c.image_size),
@@ -69,13 +68,10 @@ class ScoreProgram(PebbleProgram):
         reward_state, metrics = rwd.fit_loop(
             params.reward, dataset, key, jnp.int32(c.reward_epochs),
             jnp.float32(c.acc_threshold), c.reward_batch)
-        params = params.replace(reward=reward_state, prefs=prefs)
-        buffer = replay.relabel(seed.replay, self.learned_reward, params, c.relabel_chunk,
-                                filled)
         implied = prefs.replace(label=as_preferences(prefs.label))
         metrics = {**metrics, **preferences.label_accuracy(implied),
                    "labels/scored_images": usable.sum(dtype=jnp.int32)}
-        return seed.replace(replay=buffer, reward_params=params), metrics
+        return params.replace(reward=reward_state, prefs=prefs), metrics
 
 
 class ScorePipeline(LabelPipeline):
