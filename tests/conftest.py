@@ -38,7 +38,7 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 LONGEST_FIRST = (
     "test_sweep.py",  # ~480 s: the tiny sweep, VLM-Score
     "test_sweep_sharding.py",  # ~280 s
-    "test_learned_run.py",  # ~380 s
+    "test_learned_run.py",  # ~300 s: the CLI learning test, resume, RLVLMF.run
     "test_metaworld.py",  # ~150 s
     "test_train_cartpole.py",  # ~85 s
     "test_train_kill.py",  # ~60 s

@@ -182,7 +182,7 @@ def test_tiny_sweep_writes_every_output_and_the_table_matches_the_runs(tmp_path,
         learned = row["method"] == "rlvlmf-simulated"
         assert int(row["labels"]) == (2 * 16 if learned else 0)  # 2 seeds x the budget
         assert int(row["vlm_calls"]) == (2 * 2 * 16 if learned else 0)  # two-stage
-        assert row["device"].endswith("cpu")
+        assert row["device"] == "1 x cpu"  # where the seeds ran (summary.json: seeds_on)
         last = [c for c in curves if (c["task"], c["method"]) == (row["task"], row["method"])][-1]
         assert int(last["step"]) == 400 and float(last["mean"]) == pytest.approx(
             summary[metric]["mean"])  # the figure's last point is the table's number

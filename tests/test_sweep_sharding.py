@@ -24,6 +24,7 @@ for mode in ("off", "auto"):
     reward = jax.tree.leaves(result.state.seeds.reward_params.reward.params)
     out[mode] = {
         "where": sharding.describe(result.state),
+        "seeds_on": json.load(open(f"{sys.argv[1]}/{mode}/summary.json"))["seeds_on"],
         "eval": {k: v.tolist() for k, v in result.final_eval.items()},
         "actor": [float(abs(x).sum()) for x in jax.device_get(actor)[0]],
         "reward": [float(abs(x).sum()) for x in jax.device_get(reward)[0]]}
@@ -43,6 +44,7 @@ def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides, plum
     res = json.loads(line[len("RESULT "):])
     off, on = res["off"], res["auto"]
     assert off["where"] == "1 x cpu" and on["where"] == "4 x cpu"
+    assert off["seeds_on"] == off["where"] and on["seeds_on"] == on["where"]
     assert on["eval"].keys() == off["eval"].keys()
     for key in off["eval"]:
         np.testing.assert_allclose(on["eval"][key], off["eval"][key], rtol=1e-4, atol=1e-4,

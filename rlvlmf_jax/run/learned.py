@@ -120,7 +120,8 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     wall_s = time.perf_counter() - t_start
     if progress.env_steps >= config.steps:
         gt_loop._write_summary(run_dir, final_eval, wall_s, first_chunk_s or 0.0,
-                               progress.env_steps, {**pipeline.stats(), **analysis})
+                               progress.env_steps, {**pipeline.stats(), **analysis,
+                                                    "seeds_on": sharding.describe(state)})
     return gt_loop.RunResult(run_dir, state, final_eval, wall_s, first_chunk_s or 0.0,
                              progress.env_steps)
 

@@ -184,7 +184,8 @@ def train(
         ckpt.close()
     wall_s = time.perf_counter() - t_start
     if env_steps >= config.steps:
-        _write_summary(run_dir, final_eval, wall_s, compile_s, env_steps)
+        _write_summary(run_dir, final_eval, wall_s, compile_s, env_steps,
+                       {"seeds_on": sharding.describe(state)})
     return RunResult(run_dir, state, final_eval, wall_s, compile_s, env_steps)
 
 

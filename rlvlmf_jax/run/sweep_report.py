@@ -72,7 +72,9 @@ def _read_run(run_dir: Path, metric: str, usd_per_call: float) -> dict[str, Any]
     row = {"metric": metric, "mean": final["mean"], "stderr": final["stderr"],
            "per_seed": final["per_seed"], "seeds": seeds, "env_steps": summary["env_steps"],
            "wall_s": summary["wall_s"], "compile_s": summary.get("compile_s", math.nan),
-           "device": f"{about.get('devices', 1)} x {about.get('device', '?')}",
+           # where the seeds ran; older runs name only the first device and the count
+           "device": summary.get("seeds_on",
+                                 f"{about.get('devices', 1)} x {about.get('device', '?')}"),
            "labels": labels, "teacher": config["oracle"]["kind"] if learned else "-",
            "vlm_calls": calls, "est_cost_usd": cost, "cost_source": cost_source,
            "label_accuracy": summary.get("analysis/label_accuracy", math.nan),
