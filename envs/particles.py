@@ -35,6 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rlvlmf_jax._topk import top_k
+
 GRAVITY = jnp.array([0.0, 0.0, -9.81])
 
 
@@ -164,7 +166,7 @@ def prune_candidates(x, cand, exclude, radius: float, keep: int) -> jax.Array:
     d = x[:, None, :] - x[j]
     r2 = jnp.sum(d * d, -1)
     ok = (cand >= 0) & (j != i) & ~exclude(i, j) & (r2 < radius * radius)
-    score, idx = jax.lax.top_k(jnp.where(ok, -r2, -jnp.inf), keep)
+    score, idx = top_k(jnp.where(ok, -r2, -jnp.inf), keep)  # partitions over seeds
     return jnp.where(jnp.isfinite(score), jnp.take_along_axis(cand, idx, 1), -1)
 
 

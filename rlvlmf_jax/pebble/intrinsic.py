@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from rlvlmf_jax._topk import top_k
+
 
 class RunningMeanStd(struct.PyTreeNode):
     """Mean and variance of every value seen so far (Chan et al.'s pairwise update)."""
@@ -59,7 +61,7 @@ def knn_distance(states: jax.Array, reference: jax.Array, count: jax.Array, k: i
     )
     valid = jnp.arange(reference.shape[0]) < count
     sq = jnp.where(valid[None, :], jnp.maximum(sq, 0.0), jnp.inf)
-    neg_smallest, _ = jax.lax.top_k(-sq, k + 1)
+    neg_smallest, _ = top_k(-sq, k + 1)  # not lax.top_k: keeps sharded seeds apart
     distance = jnp.sqrt(-neg_smallest[:, -1])
     return jnp.where(jnp.isfinite(distance), distance, 0.0)  # fewer than k + 1 states yet
 

@@ -19,6 +19,8 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from rlvlmf_jax._topk import top_k_indices
+
 QUERY_METHODS = ("uniform", "disagreement", "entropy")
 
 # (idx_0 [P], idx_1 [P]) -> score [P]; higher is more informative
@@ -63,5 +65,5 @@ def select_pairs(key: jax.Array, method: str, n_queries: int, insert_pos: jax.Ar
         raise ValueError(f"query method {method!r} needs a pair scorer")
     pool_0, pool_1 = distinct_pairs(key, n_queries * pool_multiplier, insert_pos, size,
                                     capacity, window)
-    _, best = jax.lax.top_k(score(pool_0, pool_1), n_queries)
+    best = top_k_indices(score(pool_0, pool_1), n_queries)  # partitions over seeds
     return pool_0[best], pool_1[best]
