@@ -11,18 +11,27 @@ from rlvlmf_jax._topk import top_k, top_k_indices
 
 
 @pytest.mark.parametrize("shape, k", [((7,), 1), ((3, 50), 6), ((2, 4, 162), 8), ((5, 9), 9)])
-def test_top_k_equals_lax_top_k_with_ties_and_minus_inf(shape, k):
+def test_partition_friendly_top_k_equals_lax_top_k_with_ties_and_minus_inf(shape, k):
     rng = np.random.default_rng(k)
     x = rng.integers(0, 5, shape).astype(np.float32)  # many ties
     x[rng.random(shape) < 0.3] = -np.inf
-    values, indices = jax.jit(top_k, static_argnums=1)(x, k)
+    values, indices = jax.jit(lambda v: top_k(v, k, passes=True))(x)
     want_values, want_indices = jax.lax.top_k(x, k)
     np.testing.assert_array_equal(values, want_values)
     finite = np.isfinite(np.asarray(want_values))
     np.testing.assert_array_equal(np.asarray(indices)[finite], np.asarray(want_indices)[finite])
     assert indices.dtype == jnp.int32
     tied = np.where(np.isinf(x), -1.0, x)  # ties, all finite: every index is defined
-    np.testing.assert_array_equal(top_k_indices(tied, k), jax.lax.top_k(tied, k)[1])
+    np.testing.assert_array_equal(top_k_indices(tied, k, sort=True), jax.lax.top_k(tied, k)[1])
+
+
+def test_one_device_uses_lax_top_k():
+    x = jnp.arange(10.0)
+    text = jax.jit(lambda v: top_k(v, 3)).lower(x).as_text()
+    assert "top_k" in text  # one device: lax.top_k (chlo.top_k)
+    text = jax.jit(lambda v: top_k(v, 3, passes=True)).lower(x).as_text()
+    assert "top_k" not in text
+    np.testing.assert_array_equal(top_k_indices(x, 3), [9, 8, 7])
 
 
 def test_k_out_of_range_is_an_error():
