@@ -37,8 +37,7 @@ def top_k(x: jax.Array, k: int, *, passes: bool | None = None) -> tuple[jax.Arra
     (the values are right); callers mask on the value."""
     _check(x, k)
     if not _partition_friendly(passes):
-        values, indices = jax.lax.top_k(x, k)
-        return values, indices.astype(jnp.int32)
+        return jax.lax.top_k(x, k)  # its indices are int32 already
     column = jnp.arange(x.shape[-1])
     values, indices = [], []
     for _ in range(k):
@@ -57,7 +56,7 @@ def top_k_indices(x: jax.Array, k: int, *, sort: bool | None = None) -> jax.Arra
     ``sort`` as ``passes`` of :func:`top_k`."""
     _check(x, k)
     if not _partition_friendly(sort):
-        return jax.lax.top_k(x, k)[1].astype(jnp.int32)
+        return jax.lax.top_k(x, k)[1]
     return jnp.argsort(-x, axis=-1, stable=True)[..., :k].astype(jnp.int32)
 
 

@@ -34,12 +34,12 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # one test module per worker at a time. Modules are handed out in collection order, so
 # the longest go first and the workers finish together instead of one waiting on the
 # tiny sweep at the end. Seconds beside a second worker on the 2-core CI machine, empty
-# XLA cache (2026-12-17); a module missing from the list only runs later, never wrongly.
+# XLA cache (2026-12-18); a module missing from the list only runs later, never wrongly.
 LONGEST_FIRST = (
-    "test_sweep.py",  # ~480 s: the tiny sweep, VLM-Score
-    "test_sweep_sharding.py",  # ~280 s
-    "test_learned_run.py",  # ~300 s: the CLI learning test, resume, RLVLMF.run
-    "test_metaworld.py",  # ~150 s
+    "test_sweep.py",  # ~300 s: the tiny sweep, VLM-Score
+    "test_sweep_sharding.py",  # ~180 s
+    "test_learned_run.py",  # ~290 s: the CLI learning test, resume, RLVLMF.run
+    "test_metaworld.py",  # ~100 s
     "test_train_cartpole.py",  # ~85 s
     "test_train_kill.py",  # ~60 s
     "test_deformable_cloth.py",  # ~70 s
