@@ -12,6 +12,7 @@ _CHILD = """
 import json, os, sys
 import jax
 from rlvlmf_jax.run import config as cfg, sharding
+from rlvlmf_jax.run.learned import make_algo
 from rlvlmf_jax.run.loop import train
 
 assert jax.device_count() == 4, jax.devices()
@@ -19,7 +20,9 @@ overrides = json.loads(sys.argv[2])
 out = {}
 for mode in ("off", "auto"):
     os.environ["RLVLMF_SHARDING"] = mode
-    result = train(cfg.resolve("cartpole", "learned", None, overrides), f"{sys.argv[1]}/{mode}")
+    config = cfg.resolve("cartpole", "learned", None, overrides)
+    result = train(config, f"{sys.argv[1]}/{mode}")
+    algo = make_algo(config)  # the run's own (cached): both modes share it
     actor = jax.tree.leaves(result.state.seeds.sac.actor_params)
     reward = jax.tree.leaves(result.state.seeds.reward_params.reward.params)
     out[mode] = {
@@ -27,7 +30,10 @@ for mode in ("off", "auto"):
         "seeds_on": json.load(open(f"{sys.argv[1]}/{mode}/summary.json"))["seeds_on"],
         "eval": {k: v.tolist() for k, v in result.final_eval.items()},
         "actor": [float(abs(x).sum()) for x in jax.device_get(actor)[0]],
-        "reward": [float(abs(x).sum()) for x in jax.device_get(reward)[0]]}
+        "reward": [float(abs(x).sum()) for x in jax.device_get(reward)[0]],
+        "compiled": {"chunk": algo.trainer.chunk_compiles,
+                     **{name: getattr(algo, name)._cache_size()
+                        for name in ("refresh", "reset_critic", "learn", "queries")}}}
 print("RESULT " + json.dumps(out))
 """
 
@@ -49,6 +55,10 @@ def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides, plum
     for key in off["eval"]:
         np.testing.assert_allclose(on["eval"][key], off["eval"][key], rtol=1e-4, atol=1e-4,
                                    err_msg=key)
+    # each program compiled once per mode: a program's output left on the sharding XLA
+    # picked (a fresh critic, replicated) made the sharded run compile its chunk 3 times
+    assert off["compiled"] == dict.fromkeys(off["compiled"], 1), off["compiled"]
+    assert on["compiled"] == dict.fromkeys(on["compiled"], 2), on["compiled"]
     for part in ("actor", "reward"):
         np.testing.assert_allclose(on[part], off[part], rtol=1e-4, err_msg=part)
         assert all(math.isfinite(x) for x in on[part])

@@ -35,7 +35,7 @@ from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram, check_schedule
 from rlvlmf_jax.pebble.labelling import LabelPipeline
 from rlvlmf_jax.pebble.scores import ScorePipeline, ScoreProgram
 from rlvlmf_jax.sac.config import SACConfig
-from rlvlmf_jax.sac.training import Trainer, TrainConfig, TrainState
+from rlvlmf_jax.sac.training import Trainer, TrainConfig, TrainState, keep_shardings, shardings
 
 ALIGNMENT_FRAMES = 256  # held-out replay frames for the reward-vs-progress correlation
 _LEARN, _QUERY, _RESET, _ALIGN = range(4)  # fold_in tags of the per-boundary keys
@@ -120,10 +120,12 @@ class RLVLMF:
         """Learns from the sessions whose labels are back (all in flight with ``wait``):
         store, fit, relabel the replay; then the reward-vs-GT rank correlation."""
         metrics: dict[str, Any] = {}
+        layout = shardings(state)
         boundary = jax.random.fold_in(key, env_steps)
         for i, pairs in enumerate(pipeline.drain() if wait else pipeline.collect()):
             k = jax.random.fold_in(jax.random.fold_in(boundary, _LEARN), i)
             state, learned = self.learn(state, pairs, k)
+            state = keep_shardings(state, layout)
             metrics.update(jax.device_get(learned))
         if metrics:
             k = jax.random.fold_in(boundary, _ALIGN)
@@ -135,12 +137,15 @@ class RLVLMF:
     def advance(self, state: TrainState, progress: LoopProgress, pipeline: LabelPipeline,
                 key: jax.Array, total_steps: int) -> tuple[TrainState, dict[str, Any]]:
         """One chunk: absorb returned labels, train, then whatever this boundary holds
-        (intrinsic refresh, critic reset, a feedback session). Updates ``progress``."""
+        (intrinsic refresh, critic reset, a feedback session). Updates ``progress``.
+        The state leaves on the shardings it came in on (see ``keep_shardings``)."""
+        layout = shardings(state)
         state, metrics = self.absorb(state, pipeline, key, progress.env_steps)
         pretraining = progress.env_steps < self.pretrain_end
         t0 = time.perf_counter()
         state, chunk_metrics = self.trainer.compiled_chunk(state)(state)
         metrics.update(jax.device_get(chunk_metrics))
+        state = keep_shardings(state, layout)
         chunk_s = time.perf_counter() - t0
         progress.env_steps += self.train_config.chunk_steps
         boundary = jax.random.fold_in(key, progress.env_steps)
@@ -149,6 +154,7 @@ class RLVLMF:
         if progress.env_steps >= self.pretrain_end and not progress.critic_reset:
             state = self.reset_critic(state, jax.random.fold_in(boundary, _RESET))
             progress.critic_reset = True
+        state = keep_shardings(state, layout)  # a fresh critic comes back replicated
         if progress.next_session <= progress.env_steps < total_steps:  # none at the very end
             progress.next_session += self.config.session_every
             q = self.queries(state, jax.random.fold_in(boundary, _QUERY))

@@ -122,6 +122,25 @@ class TrainState:
 EVAL_INITIAL_STATES = ("random", "training")
 
 
+def shardings(state: Any) -> Any:
+    """Every leaf's sharding: where a run keeps its state between programs."""
+    return jax.tree.map(lambda x: x.sharding, state)
+
+
+def keep_shardings(state: Any, layout: Any) -> Any:
+    """``state`` with every leaf on its sharding in ``layout``; a leaf already there is
+    returned as it is (no copy).
+
+    A program that makes a value afresh (a new critic from a replicated key, a flag's
+    ``zeros_like``) hands it back on the sharding XLA picks, which on a seed mesh is
+    replicated; the chunk, compiled for seed-sharded leaves, would then compile again,
+    and once more when it hands them back sharded. Host loops put each program's
+    output back on the run's layout so that a run compiles one chunk.
+    """
+    return jax.tree.map(lambda x, s: x if x.sharding == s else jax.device_put(x, s),
+                        state, layout)
+
+
 class Trainer:
     """Builds and runs the training chunk for one task and configuration.
 
