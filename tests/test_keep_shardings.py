@@ -21,7 +21,7 @@ split, whole = NamedSharding(mesh, P("seed")), NamedSharding(mesh, P())
 state = {"kept": jax.device_put(jnp.arange(8.0).reshape(2, 4), split),
          "count": jax.device_put(jnp.int32(3), whole)}
 layout = shardings(state)
-# what a jitted program makes afresh from a replicated key comes back replicated
+# a value a program makes afresh is not on the seed sharding (here: on one device)
 fresh = jax.jit(lambda k: jax.random.normal(k, (2, 4)))(jax.random.PRNGKey(0))
 out = keep_shardings({"kept": fresh, "count": state["count"]}, layout)
 same = keep_shardings(state, layout)
