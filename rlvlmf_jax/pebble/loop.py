@@ -145,7 +145,6 @@ class RLVLMF:
         t0 = time.perf_counter()
         state, chunk_metrics = self.trainer.compiled_chunk(state)(state)
         metrics.update(jax.device_get(chunk_metrics))
-        state = keep_shardings(state, layout)
         chunk_s = time.perf_counter() - t0
         progress.env_steps += self.train_config.chunk_steps
         boundary = jax.random.fold_in(key, progress.env_steps)

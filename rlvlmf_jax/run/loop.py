@@ -33,7 +33,7 @@ from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
 from rlvlmf_jax.run.logger import MetricsLogger, summarize
 from rlvlmf_jax.sac.rollout import REWARD_SOURCES
-from rlvlmf_jax.sac.training import Trainer, TrainState, keep_shardings, shardings
+from rlvlmf_jax.sac.training import Trainer, TrainState
 
 EVAL_STREAM = 0x5EED_E7A1  # fold_in tag of the evaluation keys
 RESUMABLE = ("steps", "eval.", "log.")  # keys a resumed run may change
@@ -151,7 +151,6 @@ def train(
     t0 = time.perf_counter()
     chunk = trainer.compiled_chunk(state)
     compile_s = time.perf_counter() - t0
-    layout = shardings(state)  # what the compiled chunk takes: its output goes back there
     evaluate = trainer.evaluate_jit
     logger.log(env_steps, {}, {"time/compile_s": compile_s})
 
@@ -163,7 +162,6 @@ def train(
             t0 = time.perf_counter()
             state, metrics = chunk(state)
             metrics = jax.device_get(metrics)
-            state = keep_shardings(state, layout)
             dt = time.perf_counter() - t0
             before, env_steps = env_steps, env_steps + config.train.chunk_steps
             chunks_done += 1

@@ -134,8 +134,8 @@ def keep_shardings(state: Any, layout: Any) -> Any:
     A program that makes a value afresh (a new critic from a replicated key, a flag's
     ``zeros_like``) hands it back on the sharding XLA picks, which on a seed mesh is
     replicated; the chunk, compiled for seed-sharded leaves, would then compile again,
-    and once more when it hands them back sharded. Host loops put each program's
-    output back on the run's layout so that a run compiles one chunk.
+    and once more when it hands them back sharded. The RL-VLM-F loop puts the state
+    back on the run's layout after those programs so that a run compiles one chunk.
     """
     return jax.tree.map(lambda x, s: x if x.sharding == s else jax.device_put(x, s),
                         state, layout)
