@@ -16,36 +16,18 @@ import argparse
 import json
 import platform
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from rlvlmf_jax import envs
 from rlvlmf_jax.run import rollouts
 
+from _timing import device_name, timed  # benchmarks/_timing.py
+
 FULL = dict(step_batches=(1, 64, 256, 1024, 4096, 8192), render_batches=(1, 256, 1024, 4096, 8192),
             sizes=(64, 128, 224), steps=200, max_rays=4096 * 128 * 128)
 QUICK = dict(step_batches=(1, 16, 64), render_batches=(1, 16), sizes=(64,), steps=50, max_rays=16 * 64 * 64)
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    return f"{d.platform}:{getattr(d, 'device_kind', d.platform)} ({jax.device_count()} device(s), jax {jax.__version__})"
-
-
-def timed(fn, repeats: int) -> tuple[float, float]:
-    """(first call seconds, best steady call seconds); ``fn`` must block until ready."""
-    start = time.perf_counter()
-    fn()
-    first = time.perf_counter() - start
-    best = np.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return first, best
 
 
 def bench_steps(task, batch: int, steps: int, repeats: int) -> dict:

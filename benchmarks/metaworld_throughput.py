@@ -17,36 +17,17 @@ import argparse
 import json
 import platform
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from rlvlmf_jax import envs
+
+from _timing import device_name, timed  # benchmarks/_timing.py
 
 TASKS = ("drawer-open", "soccer", "sweep-into")
 FULL = dict(batches=(1024, 4096), steps=100, size=64)
 QUICK = dict(batches=(32,), steps=20, size=64)
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    kind = getattr(d, "device_kind", d.platform)
-    return f"{d.platform}:{kind} ({jax.device_count()} device(s), jax {jax.__version__})"
-
-
-def timed(fn, repeats: int) -> tuple[float, float]:
-    """(first call seconds, best steady call seconds); ``fn`` blocks until ready."""
-    start = time.perf_counter()
-    fn()
-    first = time.perf_counter() - start
-    best = np.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return first, best
 
 
 def make_run(task, batch: int, steps: int, render: int, shadows: bool):

@@ -45,6 +45,13 @@ def _floats(text: str) -> list[float]:
     return [float(x) for x in text.split(",") if x]
 
 
+def steady_from(config: cfg.RunConfig) -> int:
+    """The env step after which chunks are timed: pre-training over and the learned
+    chunk compiled (two chunks past the critic reset)."""
+    return (config.train.learning_starts + config.pebble.unsup_steps
+            + 2 * config.train.chunk_steps)
+
+
 def one_run(base: cfg.RunConfig, latency: float, in_flight: int,
             run_dir: Path | None = None) -> dict:
     """One training run; its run directory goes to ``run_dir`` when given (a call cut
@@ -58,8 +65,7 @@ def one_run(base: cfg.RunConfig, latency: float, in_flight: int,
         wall = time.perf_counter() - t0
         records = read(out / "metrics.jsonl")
         summary = json.loads((out / "summary.json").read_text())
-    pretrain_end = config.train.learning_starts + config.pebble.unsup_steps
-    start = pretrain_end + 2 * config.train.chunk_steps  # the learned chunk has compiled
+    start = steady_from(config)
     steady = [r for r in records if "time/wall_s" in r and r["step"] > start]
     chunk_steps = config.seeds * config.train.chunk_steps
     last = max((r for r in records if "labels/count" in r), key=lambda r: r["step"], default={})
@@ -86,25 +92,30 @@ def one_run(base: cfg.RunConfig, latency: float, in_flight: int,
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="cartpole")
-    p.add_argument("--preset", default="cartpole")
-    p.add_argument("--steps", type=int, default=1_000_000, help="env steps per seed")
+    p.add_argument("--preset", help="config preset (default: cartpole; --quick: cartpole_cpu)")
+    p.add_argument("--steps", type=int, help="env steps per seed (default: 1M; --quick: 5000)")
     p.add_argument("--seeds", type=int, default=1)
-    p.add_argument("--latencies", default="0,2", help="seconds per pair, comma-separated")
+    p.add_argument("--latencies", help="seconds per pair, comma-separated (default: 0,2; "
+                   "--quick: 0,0.05)")
     p.add_argument("--in-flight", type=int, default=32, help="pairs answered at once")
-    p.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny CPU smoke run: other defaults, what you pass still wins")
     p.add_argument("--out", help="write JSON results here")
     p.add_argument("--run-dirs", help="keep each run's directory under this folder")
     p.add_argument("overrides", nargs="*", help="config overrides, section.key=value")
     args = p.parse_args(argv)
 
     overrides = cfg.parse_overrides(args.overrides)
-    preset = args.preset
-    if args.quick:
-        preset, args.steps, args.latencies = "cartpole_cpu", 5000, "0,0.05"
+    defaults = ("cartpole_cpu", 5000, "0,0.05") if args.quick else ("cartpole", 1_000_000, "0,2")
+    preset, args.steps, args.latencies = (given if given is not None else default for given, default
+                                          in zip((args.preset, args.steps, args.latencies), defaults))
     overrides = {"steps": args.steps, "seeds": args.seeds, "oracle.kind": "gt",
                  "log.progress": "false", "log.tensorboard": "false",
                  "log.checkpoint_every": 0, "eval.every": 0, **overrides}
     base = cfg.resolve(args.task, "learned", preset, overrides)
+    if base.steps <= steady_from(base):
+        p.error(f"--steps {base.steps} ends before any chunk is timed (timing starts "
+                f"after step {steady_from(base)}: pre-training, then two chunks to compile)")
 
     import jax
 

@@ -1,0 +1,34 @@
+"""What the throughput benchmarks share: the device's name and a timed call.
+
+Imported by the scripts in this folder (``python benchmarks/X.py`` puts it on the path).
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+
+
+def device_name() -> str:
+    """``platform:kind (N device(s), jax V)``, the line every result file is labelled with."""
+    d = jax.devices()[0]
+    kind = getattr(d, "device_kind", d.platform)
+    return f"{d.platform}:{kind} ({jax.device_count()} device(s), jax {jax.__version__})"
+
+
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """(first call seconds, best steady call seconds); ``fn`` must block until ready.
+
+    The first call holds the compile; the best of ``repeats`` later calls is the figure
+    least disturbed by whatever else the machine is doing."""
+    start = time.perf_counter()
+    fn()
+    first = time.perf_counter() - start
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return first, best
