@@ -3,8 +3,10 @@
 import dataclasses
 import json
 import logging
+import socket
 import time
 import traceback
+import types
 
 import numpy as np
 import pytest
@@ -150,6 +152,48 @@ def test_rejected_request_skips_one_pair(server, monkeypatch):
         assert o.stats().get("retries", 0) == 0
     assert out.reasons == ("rejected", "ok", "ok")
     assert out.labels.tolist() == [-1, *expected[1:].tolist()]
+
+
+def test_a_dead_server_stops_the_oracle_instead_of_spending_the_budget(monkeypatch):
+    """Nothing listens on the URL: after ``max_failures_in_a_row`` queries with no
+    answer the oracle stops with one line naming the URL, and sends nothing more."""
+    with socket.socket() as sock:  # a port nothing listens on: connections are refused
+        sock.bind(("127.0.0.1", 0))
+        url = f"http://127.0.0.1:{sock.getsockname()[1]}/v1"
+    srv = types.SimpleNamespace(openai_url=url)
+    pairs, _ = make_pairs(12)
+    oracle = make_oracle(srv, "openai", monkeypatch, max_retries=1, max_in_flight=2,
+                         max_failures_in_a_row=3)
+    with pytest.raises(FatalOracleError) as info:
+        oracle.label(pairs)
+    message = str(info.value)
+    assert "\n" not in message and "3 queries in a row" in message and srv.openai_url in message
+    assert "connection failed" in message
+    stats = oracle.stats()
+    assert stats["connection_errors"] <= 2 * (3 + 2)  # 2 attempts x (3 + those in flight)
+    assert stats["reason/http_error"] <= 3 + 2
+    with pytest.raises(FatalOracleError):  # stays stopped, tries nothing more
+        oracle.label(pairs)
+    assert oracle.stats()["connection_errors"] == stats["connection_errors"]
+    oracle.close()
+
+
+def test_answered_queries_reset_the_failure_count(server, monkeypatch):
+    """Only failures in a row count (an answer resets them); 0 never stops."""
+    pairs, expected = make_pairs(2)
+    with make_oracle(server, "openai", monkeypatch, max_retries=0, max_in_flight=1,
+                     prompt="single_stage", max_failures_in_a_row=2) as oracle:
+        server.inject("503")
+        assert oracle.label(pairs).reasons == ("http_error", "ok")
+        server.inject("503")  # the second failure, but not in a row
+        assert oracle.label(make_pairs(1)[0]).reasons == ("http_error",)
+        server.inject("503")
+        with pytest.raises(FatalOracleError, match="2 queries in a row"):
+            oracle.label(make_pairs(1)[0])
+    server.inject("503", "503", "503")
+    with make_oracle(server, "openai", monkeypatch, max_retries=0, max_in_flight=1,
+                     prompt="single_stage", max_failures_in_a_row=0) as oracle:
+        assert oracle.label(make_pairs(3)[0]).reasons == ("http_error",) * 3
 
 
 def test_bad_answers_are_counted_and_cached(server, monkeypatch, tmp_path):

@@ -124,6 +124,11 @@ class OracleConfig:
     """Fraction of each backoff delay drawn at random, so threads do not retry in step."""
     max_retry_after_s: float = 300.0
     """Longest Retry-After the client will honour."""
+    max_failures_in_a_row: int = 16
+    """Queries in a row that end with no answer (retries exhausted, or rejected) before
+    the oracle stops with ``FatalOracleError``: a dead server or a wrong URL then ends
+    the run in about a minute, instead of spending its whole label budget on -1s.
+    Any answered query resets the count; 0 never stops."""
     cache_path: str | None = None
     """SQLite label cache; None keeps no cache (every run pays again)."""
     store_images: bool = True
@@ -145,6 +150,8 @@ class OracleConfig:
             raise OracleConfigError("max_in_flight must be >= 1")
         if self.max_retries < 0:
             raise OracleConfigError("max_retries must be >= 0")
+        if self.max_failures_in_a_row < 0:
+            raise OracleConfigError("max_failures_in_a_row must be >= 0 (0: never stop)")
 
     def price_of(self, model: str) -> ModelPrice | None:
         return next((p for p in self.prices if p.model == model), None)

@@ -12,7 +12,8 @@ at once. For every pair the order of work is:
 4. the answer is parsed and the record committed to the cache *before* it is returned.
 
 A 401/403/404 on any call stops the oracle: the batch's future raises
-``FatalOracleError`` and every queued pair returns without sending anything.
+``FatalOracleError`` and every queued pair returns without sending anything. So do
+``max_failures_in_a_row`` queries in a row that got no answer (a dead server).
 """
 
 from __future__ import annotations
@@ -93,6 +94,7 @@ class VLMOracle:
         self._queries = 0
         self._sessions = 0
         self._fatal: FatalOracleError | None = None
+        self._failures_in_a_row = 0
         self._closing = False
         self._batches: list[Batch] = []
         self._batches_lock = threading.Lock()
@@ -332,14 +334,13 @@ class VLMOracle:
         try:
             label, score, reason = ask(list(images.values()), calls)
             rows = [c.pop("_row") for c in calls if "_row" in c]
-        except RetriesExhausted as err:
+        except (RetriesExhausted, RequestRejected) as err:
             log.warning("%s", err)
-            self.counters.add(f"reason/{Reason.HTTP_ERROR}")
-            return PairResult(NO_PREFERENCE, Reason.HTTP_ERROR, *self._texts(calls))
-        except RequestRejected as err:
-            log.warning("%s", err)
-            self.counters.add(f"reason/{Reason.REJECTED}")
-            return PairResult(NO_PREFERENCE, Reason.REJECTED, *self._texts(calls))
+            reason = Reason.HTTP_ERROR if isinstance(err, RetriesExhausted) else Reason.REJECTED
+            self.counters.add(f"reason/{reason}")
+            self._count_failure(err)
+            return PairResult(NO_PREFERENCE, reason, *self._texts(calls))
+        self._count_failure(None)
         shas = list(images)
         rec = LabelRecord(
             key=key, kind="score" if ask == self._ask_score else "preference", label=label,
@@ -355,6 +356,20 @@ class VLMOracle:
             self.cache.put(rec, images, rows)  # committed before anyone sees the label
         self.counters.add(f"reason/{reason}")
         return self._result(rec, cached=False)
+
+    def _count_failure(self, err: Exception | None) -> None:
+        """Counts a query that got no answer (``err``) or resets the count (None); past
+        ``max_failures_in_a_row`` the oracle stops, and this query's batch fails."""
+        limit = self.config.max_failures_in_a_row
+        with self._budget_lock:
+            self._failures_in_a_row = 0 if err is None else self._failures_in_a_row + 1
+            if err is None or not limit or self._failures_in_a_row < limit:
+                return
+            self._fatal = self._fatal or FatalOracleError(
+                f"{err} -- {self._failures_in_a_row} queries in a row got no answer, so the "
+                f"oracle stopped rather than spend the label budget on them; is "
+                f"{self.config.backend.base_url} up? (max_failures_in_a_row: 0 never stops)")
+        self._check_fatal()
 
     @staticmethod
     def _texts(calls: list[dict]) -> tuple[str | None, str | None]:
