@@ -35,6 +35,7 @@ from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram, check_schedule
 from rlvlmf_jax.pebble.labelling import LabelPipeline
 from rlvlmf_jax.pebble.scores import ScorePipeline, ScoreProgram
 from rlvlmf_jax.sac.config import SACConfig
+from rlvlmf_jax.sac.divergence import DivergenceWatch
 from rlvlmf_jax.sac.training import Trainer, TrainConfig, TrainState, keep_shardings, shardings
 
 ALIGNMENT_FRAMES = 256  # held-out replay frames for the reward-vs-progress correlation
@@ -180,11 +181,13 @@ class RLVLMF:
         state, progress = self.init(k_init, seeds)
         pipeline = self.pipeline(oracle, synchronous)
         history: list[dict[str, Any]] = []
+        watch = DivergenceWatch(seeds)
         bar = progress_bar_for(steps, progress_bar)
         try:
             while progress.env_steps < steps:
                 state, metrics = self.advance(state, progress, pipeline, k_loop, steps)
                 history.append({"step": progress.env_steps, **metrics})
+                watch.check(state.seeds.sac, progress.env_steps)  # raises: none left
                 if logger is not None:
                     logger.log(progress.env_steps, metrics)
                 bar.update(self.train_config.chunk_steps)

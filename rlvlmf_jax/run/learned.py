@@ -28,6 +28,7 @@ from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop as gt_loop
 from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
+from rlvlmf_jax.sac.divergence import DivergenceWatch
 from rlvlmf_jax.run.logger import MetricsLogger, summarize
 from rlvlmf_jax.run.teacher import make_teacher
 
@@ -78,6 +79,7 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     pipeline = algo.pipeline(oracle, config.oracle.synchronous, progress)
     bar = progress_bar_for(config.steps, config.log.progress, progress.env_steps,
                            f"{config.task} learned/{config.oracle.kind} x{config.seeds}")
+    watch = DivergenceWatch(config.seeds)
     final_eval: dict[str, np.ndarray] = {}
     chunks, first_chunk_s = 0, None
     try:
@@ -102,6 +104,7 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
                 final_eval = {k: v for k, v in metrics.items() if k.startswith("eval/")}
             per_seed, run_wide = _split(metrics)
             logger.log(progress.env_steps, per_seed, {**run_wide, **scalars})
+            watch.check(state.seeds.sac, progress.env_steps)  # raises when every seed diverged
             if save:
                 ckpt.save(progress.env_steps, state, {"loop": progress.to_dict()})
             _advance(bar, config, pipeline, metrics, scalars)
@@ -121,7 +124,8 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     if progress.env_steps >= config.steps:
         gt_loop._write_summary(run_dir, final_eval, wall_s, first_chunk_s or 0.0,
                                progress.env_steps, {**pipeline.stats(), **analysis,
-                                                    "seeds_on": sharding.describe(state)})
+                                                    "seeds_on": sharding.describe(state),
+                                                    **watch.summary()})
     return gt_loop.RunResult(run_dir, state, final_eval, wall_s, first_chunk_s or 0.0,
                              progress.env_steps)
 

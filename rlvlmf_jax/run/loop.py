@@ -31,6 +31,7 @@ import numpy as np
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
+from rlvlmf_jax.sac.divergence import DivergenceWatch
 from rlvlmf_jax.run.logger import MetricsLogger, summarize
 from rlvlmf_jax.sac.rollout import REWARD_SOURCES
 from rlvlmf_jax.sac.training import Trainer, TrainState
@@ -155,6 +156,7 @@ def train(
     logger.log(env_steps, {}, {"time/compile_s": compile_s})
 
     bar = _progress(config, env_steps)
+    watch = DivergenceWatch(config.seeds)
     final_eval: dict[str, np.ndarray] = {}
     chunks_done = 0
     try:
@@ -175,6 +177,7 @@ def train(
                 scalars["time/eval_s"] = time.perf_counter() - t0
                 final_eval = {k: v for k, v in metrics.items() if k.startswith("eval/")}
             logger.log(env_steps, metrics, scalars)
+            watch.check(state.seeds.sac, env_steps)  # raises when every seed diverged
             if _due(config.log.checkpoint_every, before, env_steps, last):
                 ckpt.save(env_steps, state, {"chunks": int(state.chunks)})
             _advance(bar, config.train.chunk_steps, metrics, scalars)
@@ -185,7 +188,7 @@ def train(
     wall_s = time.perf_counter() - t_start
     if env_steps >= config.steps:
         _write_summary(run_dir, final_eval, wall_s, compile_s, env_steps,
-                       {"seeds_on": sharding.describe(state)})
+                       {"seeds_on": sharding.describe(state), **watch.summary()})
     return RunResult(run_dir, state, final_eval, wall_s, compile_s, env_steps)
 
 

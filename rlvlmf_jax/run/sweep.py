@@ -45,6 +45,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from rlvlmf_jax.errors import TrainingDiverged
 from rlvlmf_jax.run import config as cfg
 
 METAWORLD = ("drawer-open", "soccer", "sweep-into")
@@ -228,7 +229,12 @@ def run(sweep: Sweep, out: Path | str, *, log=None) -> list[dict[str, Any]]:
         log(f"[{i}/{len(sweep.runs)}] {spec.name}: {spec.config.seeds} seeds x "
             f"{spec.config.steps} steps" + (" (resumed)" if resume else ""))
         t0 = time.perf_counter()
-        result = train(spec.config, run_dir, resume=resume)
+        try:
+            result = train(spec.config, run_dir, resume=resume)
+        except TrainingDiverged as err:  # the other runs go on; the table says so
+            log(f"[{i}/{len(sweep.runs)}] {spec.name}: {err}")
+            records.append({**record, "status": "diverged", "note": str(err)})
+            continue
         records.append({**record, "status": "done", "reused": False,
                         "sweep_wall_s": time.perf_counter() - t0,
                         "env_steps": result.env_steps})

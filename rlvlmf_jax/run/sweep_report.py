@@ -43,7 +43,8 @@ def collect(out: Path) -> dict[str, Any]:
         if rec["status"] == "done" and (run_dir / "summary.json").is_file():
             row.update(_read_run(run_dir, sweep["metrics"][rec["task"]], sweep["usd_per_call"]))
         else:
-            row["status"] = "skipped" if rec["status"] == "skipped" else "unfinished"
+            row["status"] = rec["status"] if rec["status"] in ("skipped", "diverged") \
+                else "unfinished"
         runs.append(row)
     return {**sweep, "runs": runs}
 

@@ -171,12 +171,13 @@ def _train(args) -> int:
     from rlvlmf_jax.run import loop
 
     from rlvlmf_jax.oracle.config import OracleConfigError
+    from rlvlmf_jax.errors import TrainingDiverged
     from rlvlmf_jax.oracle.transport import FatalOracleError
 
     enable_compile_cache()
     try:
         result = loop.train(config, run_dir, resume=bool(args.resume))
-    except (cfg.ConfigError, OracleConfigError, FatalOracleError) as err:
+    except (cfg.ConfigError, OracleConfigError, FatalOracleError, TrainingDiverged) as err:
         raise UsageError(f"{err} (run directory: {run_dir})") from None
     print(f"run directory: {run_dir}")
     first = "first chunk" if config.reward == "learned" else "compile"

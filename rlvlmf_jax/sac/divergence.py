@@ -1,0 +1,65 @@
+"""Watching a run's seeds for divergence: parameters that are no longer finite.
+
+A learning rate far too high, a reward that overflows, a NaN frame: SAC's parameters
+turn to NaN or inf and every later update keeps them there, while the run goes on
+logging nulls for hours. After each chunk the host loops (``rlvlmf_jax.run.loop``,
+``rlvlmf_jax.run.learned``, ``RLVLMF.run``) ask one small jitted question -- are this
+seed's actor, critics and temperature all finite? -- and say so on stderr the first
+time a seed fails it. Its metrics read NaN from then on, the others train on (seeds
+are independent), and a run directory's ``summary.json`` gets ``diverged_at_step``
+per seed. When every seed has diverged the run stops with
+:class:`~rlvlmf_jax.errors.TrainingDiverged` before writing a checkpoint of the
+diverged state, so ``--resume`` restarts from the last finite one.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rlvlmf_jax.errors import TrainingDiverged
+
+
+def finite_per_seed(sac: Any) -> jax.Array:
+    """``[S]`` bool: every leaf of each seed's actor, critics and ``log_alpha`` finite."""
+    return _all_finite((sac.actor_params, sac.critic_params, sac.log_alpha))
+
+
+@jax.jit
+def _all_finite(tree: Any) -> jax.Array:
+    per_leaf = [jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1)
+                for x in jax.tree.leaves(tree)]
+    return jnp.stack(per_leaf).all(axis=0)
+
+
+class DivergenceWatch:
+    """Remembers the step at which each seed first had non-finite parameters."""
+
+    def __init__(self, seeds: int, log: Callable[[str], None] | None = None):
+        self.seeds = seeds
+        self.at_step: dict[int, int] = {}
+        self._log = log or (lambda message: print(message, file=sys.stderr))
+
+    def check(self, sac: Any, env_steps: int) -> None:
+        """Call after each chunk with ``state.seeds.sac``; raises when no seed is left."""
+        finite = np.asarray(jax.device_get(finite_per_seed(sac)))
+        for seed in np.flatnonzero(~finite).tolist():
+            if seed not in self.at_step:
+                self.at_step[seed] = env_steps
+                self._log(f"seed {seed} diverged by step {env_steps}: its SAC parameters are "
+                          "no longer finite (its metrics read NaN from here; lower the "
+                          "learning rates?)")
+        if len(self.at_step) == self.seeds:
+            raise TrainingDiverged(
+                f"every seed diverged (non-finite SAC parameters) by step {env_steps}; "
+                "no checkpoint of that state was written")
+
+    def summary(self) -> dict[str, Any]:
+        """``{"diverged_at_step": [step or None per seed]}``, or ``{}`` if none did."""
+        if not self.at_step:
+            return {}
+        return {"diverged_at_step": [self.at_step.get(s) for s in range(self.seeds)]}

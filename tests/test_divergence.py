@@ -1,0 +1,86 @@
+"""A seed whose SAC parameters stop being finite is reported; a run with none left stops."""
+
+from __future__ import annotations
+
+import json
+import types
+
+import numpy as np
+import pytest
+
+from rlvlmf_jax import cli
+from rlvlmf_jax.errors import TrainingDiverged
+from rlvlmf_jax.sac import divergence
+from rlvlmf_jax.sac import probes
+
+probes.register()
+
+# test_train_cli.py's learner and schedule: one pytest process shares their programs
+TINY = ["sac.actor_hidden=8,8", "sac.critic_hidden=[8, 8]", "sac.batch_size=16",
+        "train.num_envs=4", "train.updates_per_step=0.5", "train.learning_starts=40",
+        "train.buffer_capacity=100", "train.chunk_steps=40", "eval.episodes=3",
+        "log.progress=false"]
+
+
+def _sac(actor, critic, log_alpha):
+    return types.SimpleNamespace(actor_params={"w": np.asarray(actor, np.float32)},
+                                 critic_params={"q": np.asarray(critic, np.float32)},
+                                 log_alpha=np.asarray(log_alpha, np.float32))
+
+
+def test_finite_per_seed_looks_at_actor_critics_and_temperature():
+    actor, critic, log_alpha = np.ones((4, 2, 3)), np.ones((4, 2, 5)), np.zeros(4)
+    actor[1, 0, 2] = np.nan
+    critic[2, 1, 0] = np.inf
+    log_alpha[3] = -np.inf
+    got = np.asarray(divergence.finite_per_seed(_sac(actor, critic, log_alpha)))
+    want = [np.isfinite(a).all() and np.isfinite(c).all() and np.isfinite(t)
+            for a, c, t in zip(actor, critic, log_alpha)]
+    assert got.tolist() == want == [True, False, False, False]
+
+
+def test_watch_says_once_per_seed_and_stops_when_none_is_left():
+    said = []
+    watch = divergence.DivergenceWatch(2, log=said.append)
+    nan_second = _sac([[1.0], [np.nan]], np.ones((2, 1)), np.zeros(2))
+    watch.check(nan_second, 100)
+    watch.check(nan_second, 200)
+    assert len(said) == 1 and said[0].startswith("seed 1 diverged by step 100")
+    assert watch.summary() == {"diverged_at_step": [None, 100]}
+    with pytest.raises(TrainingDiverged, match="every seed diverged .* by step 300"):
+        watch.check(_sac(np.full((2, 1), np.nan), np.ones((2, 1)), np.zeros(2)), 300)
+    assert watch.summary() == {"diverged_at_step": [300, 100]}
+    assert divergence.DivergenceWatch(3).summary() == {}
+
+
+def _diverge(seeds_bad):
+    """``finite_per_seed`` as if the seeds in ``seeds_bad`` had diverged."""
+    real = divergence.finite_per_seed
+
+    def fake(sac):
+        ok = np.asarray(real(sac)).copy()
+        ok[list(seeds_bad)] = False
+        return ok
+    return fake
+
+
+def test_one_diverged_seed_is_reported_and_the_others_train_on(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(divergence, "finite_per_seed", _diverge([1]))
+    out = tmp_path / "run"
+    assert cli.main(["train", "probe-point-wall", "--reward", "sparse", "--seeds", "2",
+                     "--steps", "80", "--out", str(out), *TINY]) == 0
+    assert "seed 1 diverged by step 40" in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["diverged_at_step"] == [None, 40]
+
+
+def test_a_run_whose_seeds_all_diverged_stops_without_a_checkpoint(tmp_path, monkeypatch,
+                                                                  capsys):
+    monkeypatch.setattr(divergence, "finite_per_seed", _diverge([0, 1]))
+    out = tmp_path / "run"
+    assert cli.main(["train", "probe-point-wall", "--reward", "sparse", "--seeds", "2",
+                     "--steps", "80", "--out", str(out), *TINY]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "every seed diverged" in err and str(out) in err, err
+    assert not (out / "summary.json").exists()
+    assert not any((out / "checkpoints").iterdir())
