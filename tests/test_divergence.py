@@ -84,3 +84,27 @@ def test_a_run_whose_seeds_all_diverged_stops_without_a_checkpoint(tmp_path, mon
     assert "every seed diverged" in err and str(out) in err, err
     assert not (out / "summary.json").exists()
     assert not any((out / "checkpoints").iterdir())
+
+
+def test_a_sweep_marks_a_diverged_run_and_goes_on(tmp_path, monkeypatch):
+    """``rlvlmf sweep``: the diverged cell is a row that says so; the next cell still
+    runs (training itself is stubbed here: only the sweep's handling is under test)."""
+    from rlvlmf_jax.run import loop, sweep, sweep_report
+
+    path = tmp_path / "sweep.toml"
+    path.write_text('tasks = ["cartpole"]\nmethods = ["gt-dense", "gt-sparse"]\nseeds = 2\n')
+    grid = sweep.load(path)
+    ran = []
+
+    def train(config, run_dir, resume=False):
+        ran.append(config.reward)
+        raise TrainingDiverged("every seed diverged (non-finite SAC parameters) by step 40")
+    monkeypatch.setattr(loop, "train", train)
+    said = []
+    records = sweep.run(grid, tmp_path / "out", log=said.append)
+    assert ran == ["gt", "sparse"]
+    assert [r["status"] for r in records] == ["diverged", "diverged"]
+    assert any("cartpole/gt-dense: every seed diverged" in s for s in said)
+    sweep_report.write_report(tmp_path / "out")
+    table = (tmp_path / "out" / "results.md").read_text()
+    assert "| cartpole | gt-dense | diverged |" in table
