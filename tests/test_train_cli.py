@@ -79,6 +79,7 @@ def test_eval_writes_results_gif_and_curve(run_dir, capsys):
         (["train", "probe-point", "train.num_envs=3"], "multiple of train.num_envs"),
         (["train", "no-such-task"], "unknown task 'no-such-task'"),
         (["train", "probe-point", "--config", "nope"], "no preset 'nope'"),
+        (["train", "probe-point", "--config", "/no/such.toml"], "no config file /no/such.toml"),
         (["train", "probe-point", "sac"], "expected KEY=VALUE"),
         (["eval", "/nonexistent/run"], "holds no run"),
     ],
@@ -87,6 +88,14 @@ def test_bad_input_is_one_line_exit_2(argv, message, capsys):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1, err
+
+
+def test_a_preset_that_is_not_toml_is_named_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("steps = [\n")
+    assert cli.main(["train", "probe-point", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{bad}: not valid TOML" in err and err.count(str(bad)) == 1, err
 
 
 def test_presets_resolve():

@@ -258,6 +258,8 @@ def preset_path(name_or_path: str) -> Path:
     found = find_preset(name_or_path)
     if found is not None:
         return found
+    if path.suffix in (".toml", ".json") or len(path.parts) > 1:
+        raise ConfigError(f"no config file {name_or_path}")
     names = {p.stem for d in config_dirs() for p in d.glob("*.toml")}
     known = ", ".join(sorted(names)) or "none found"
     raise ConfigError(f"no preset {name_or_path!r} (a TOML file, or one of: {known})")
@@ -266,8 +268,8 @@ def preset_path(name_or_path: str) -> Path:
 def load_preset(path: Path) -> dict[str, Any]:
     try:
         return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: {err}") from None
+    except tomllib.TOMLDecodeError as err:  # resolve() names the file
+        raise ConfigError(f"not valid TOML: {err}") from None
 
 
 def resolve(
