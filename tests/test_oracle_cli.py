@@ -144,5 +144,7 @@ output_per_mtok = 2.5
     (tmp_path / "bad.toml").write_text("[backends.x]\nmodle = 'typo'\n")
     with pytest.raises(OracleConfigError, match="modle"):
         load_config_file(tmp_path / "bad.toml")
+    with pytest.raises(OracleConfigError, match="no oracle config file .*missing.toml"):
+        load_config_file(tmp_path / "missing.toml")
     with pytest.raises(OracleConfigError, match="protocol"):
         make_config(None, "openai", {"protocol": "grpc"})

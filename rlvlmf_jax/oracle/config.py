@@ -204,6 +204,8 @@ def load_config_file(path: str | os.PathLike | None) -> ConfigFile:
     if path is None:
         return ConfigFile(dict(PRESETS))
     path = Path(path)
+    if not path.is_file():
+        raise OracleConfigError(f"no oracle config file {path}")
     text = path.read_text()
     try:
         raw = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
