@@ -85,6 +85,21 @@ def test_vlm_teacher_without_its_key_is_a_clear_error(monkeypatch):
         make_teacher(TeacherConfig(kind="vlm", backend="openai"), _Task(), None)
 
 
+def test_a_learned_run_with_a_bad_teacher_fails_before_making_its_run_directory(
+        tmp_path, monkeypatch, capsys):
+    from rlvlmf_jax import cli
+
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    for flags in (["--backend", "openai"], ["--oracle-config", str(tmp_path / "no.toml")]):
+        out = tmp_path / "run"
+        assert cli.main(["train", "cartpole", "--reward", "learned", "--oracle", "vlm",
+                         *flags, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "run directory" not in err, err
+        assert ("OPENAI_API_KEY" in err) or ("no oracle config file" in err), err
+        assert not out.exists()
+
+
 def test_delayed_oracle_models_a_server_with_a_concurrency_limit():
     latency = 0.15
     slow = Delayed(GTPreference(), latency, in_flight=4)

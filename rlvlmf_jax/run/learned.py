@@ -30,7 +30,7 @@ from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
 from rlvlmf_jax.sac.divergence import DivergenceWatch
 from rlvlmf_jax.run.logger import MetricsLogger, summarize
-from rlvlmf_jax.run.teacher import make_teacher
+from rlvlmf_jax.run.teacher import check_teacher, make_teacher
 
 _LOOP_STREAM = 0x100F  # fold_in tag of the loop's keys (sessions, learning, resets)
 
@@ -60,6 +60,8 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     ``oracle`` replaces the one ``config.oracle`` describes (tests, custom teachers)."""
     t_start = time.perf_counter()
     run_dir = Path(run_dir)
+    if oracle is None:  # a bad teacher setting fails before the run directory exists
+        check_teacher(config.oracle, config.pebble.feedback)
     algo = make_algo(config, task)
     gt_loop._prepare_dir(run_dir, config, resume, algo.trainer)
     ckpt = Checkpointer(run_dir / "checkpoints", keep=config.log.keep_checkpoints)

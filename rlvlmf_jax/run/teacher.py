@@ -163,10 +163,26 @@ def _vlm_teacher(config: TeacherConfig, task: Any, run_dir: Path | None,
                                    api_key_env=None)
         client = VLMOracle(oc.OracleConfig(backend=backend, **settings), task.goal)
         return _MockOracle(client, server)
+    return VLMOracle(_vlm_config(config, settings), task.goal)
+
+
+def _vlm_config(config: TeacherConfig, settings: dict[str, Any]):
+    from rlvlmf_jax.oracle import config as oc
+
     file = oc.load_config_file(config.config_file or None)
     overrides = {"model": config.model, "base_url": config.base_url,
                  "api_key_env": config.api_key_env}
-    oracle_config = oc.make_config(file, config.backend or None,
-                                   backend_overrides={k: v or None for k, v in overrides.items()},
-                                   **settings)
-    return VLMOracle(oracle_config, task.goal)
+    return oc.make_config(file, config.backend or None,
+                          backend_overrides={k: v or None for k, v in overrides.items()},
+                          **settings)
+
+
+def check_teacher(config: TeacherConfig, feedback: str = "preference") -> None:
+    """Raises what :func:`make_teacher` would (a missing config file, an unknown
+    backend, an unset API key) without starting anything: a run checks this before it
+    creates its run directory."""
+    from rlvlmf_jax.oracle import config as oc
+
+    if config.kind == "vlm":
+        prompt = "score" if feedback == "score" else config.prompt
+        oc.resolve_api_key(_vlm_config(config, {"prompt": prompt}).backend)

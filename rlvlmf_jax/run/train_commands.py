@@ -178,7 +178,8 @@ def _train(args) -> int:
     try:
         result = loop.train(config, run_dir, resume=bool(args.resume))
     except (cfg.ConfigError, OracleConfigError, FatalOracleError, TrainingDiverged) as err:
-        raise UsageError(f"{err} (run directory: {run_dir})") from None
+        where = f" (run directory: {run_dir})" if run_dir.exists() else ""
+        raise UsageError(f"{err}{where}") from None
     print(f"run directory: {run_dir}")
     first = "first chunk" if config.reward == "learned" else "compile"
     print(
