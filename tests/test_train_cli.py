@@ -116,3 +116,41 @@ def test_bad_preset_names_its_file(tmp_path):
     bad.write_text("[sac]\nbatch_sise = 3\n")
     with pytest.raises(cfg.ConfigError, match="bad.toml: unknown config key 'sac.batch_sise'"):
         cfg.resolve("probe-point", preset=str(bad))
+
+
+def _damage(checkpoint):
+    """Truncates every data file of a checkpoint's ``state`` item, as a full disk would."""
+    files = [f for f in (checkpoint / "state").rglob("*") if f.is_file() and f.parent.name == "d"]
+    assert files
+    for f in files:
+        f.write_bytes(f.read_bytes()[:10])
+
+
+def test_resume_skips_a_damaged_checkpoint_for_the_one_before(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["train", "probe-point-wall", "--reward", "sparse", "--seeds", "2", "--out",
+            str(out), *TINY, "log.checkpoint_every=40"]
+    assert cli.main([*argv, "--steps", "120"]) == 0
+    _damage(out / "checkpoints" / "120")
+    capsys.readouterr()
+    assert cli.main(["train", "--resume", str(out), "--steps", "160"]) == 0
+    err = capsys.readouterr().err
+    assert "checkpoint" in err and "120 cannot be read" in err and "trying checkpoint 80" in err
+    assert (out / "checkpoints" / "damaged-120").is_dir()  # kept aside, not deleted
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["120", "160",
+                                                                       "damaged-120"]
+    records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if "train/episodes" in r] == [40, 80, 120, 160]
+
+
+def test_no_readable_checkpoint_is_one_line(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli.main(["train", "probe-point-wall", "--reward", "sparse", "--steps", "40",
+                     "--out", str(out), *TINY]) == 0
+    _damage(out / "checkpoints" / "40")
+    capsys.readouterr()
+    for argv in (["train", "--resume", str(out), "--steps", "80"], ["eval", str(out), "--no-gif"]):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[0].startswith(f"rlvlmf {argv[0]}: error: no checkpoint in ") \
+            and "can be read" in err[0], err

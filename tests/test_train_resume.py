@@ -10,7 +10,7 @@ import pytest
 
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop
-from rlvlmf_jax.run.checkpoint import Checkpointer
+from rlvlmf_jax.run.checkpoint import Checkpointer, CheckpointMismatch
 from rlvlmf_jax.sac import probes
 
 probes.register()
@@ -88,6 +88,18 @@ def test_checkpoint_holds_full_state_and_ignores_partial_saves(uninterrupted):
     np.testing.assert_array_equal(
         np.asarray(light.seeds.sac.log_alpha), np.asarray(state.seeds.sac.log_alpha)
     )
+    ckpt.close()
+
+
+def test_a_checkpoint_of_another_configuration_is_an_error_not_skipped(uninterrupted):
+    """Damage makes restore_latest fall back to an older checkpoint; a checkpoint
+    shaped for other networks must not (every older one would be skipped too)."""
+    ckpt = Checkpointer(uninterrupted.run_dir / "checkpoints")
+    other = _config(**{"sac.actor_hidden": "4,4"})
+    said = []
+    with pytest.raises(CheckpointMismatch, match="does not match"):
+        ckpt.restore_latest(loop.abstract_state(loop.make_trainer(other), other), log=said.append)
+    assert said == [] and ckpt.all_steps() == [80, 160]
     ckpt.close()
 
 

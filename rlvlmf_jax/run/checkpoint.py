@@ -17,10 +17,19 @@ complete, and lists only completed steps, so a run killed mid-save leaves at mos
 ``*.orbax-checkpoint-tmp*`` directory that :meth:`Checkpointer.latest_step` never
 returns. Saves are synchronous: the next chunk donates the state's buffers, so a save
 must be done reading them before training continues.
+
+Damage: a complete checkpoint whose files were later truncated or lost (a full disk,
+a bad copy) cannot be read. :meth:`Checkpointer.restore_latest` then says so in one
+line and falls back to the next older one; with none readable it raises
+:class:`CheckpointError`, one line. A checkpoint of another configuration is never
+skipped over like that: it is :class:`CheckpointMismatch`.
 """
 
 from __future__ import annotations
 
+import logging
+import sys
+import warnings
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -30,6 +39,14 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 ITEMS = ("state", "replay")
+
+
+class CheckpointError(Exception):
+    """No checkpoint of a run can be read; printed as one line."""
+
+
+class CheckpointMismatch(CheckpointError, ValueError):
+    """A checkpoint holds another configuration's training state."""
 
 
 def _is_replay(path: tuple) -> bool:
@@ -70,7 +87,7 @@ class Checkpointer:
 
     def save(self, step: int, state: Any, meta: dict[str, Any] | None = None) -> None:
         items, paths = _split(state)
-        meta = {**(meta or {}), "step": int(step), "paths": paths}
+        meta = {**(meta or {}), "step": int(step), "paths": paths, "shapes": _shapes(state)}
         args = {name: ocp.args.StandardSave(items[name]) for name in ITEMS}
         self._manager.save(
             int(step), args=ocp.args.Composite(meta=ocp.args.JsonSave(meta), **args)
@@ -93,16 +110,9 @@ class Checkpointer:
             }
             for name in items
         }
+        meta = self._matching_meta(step, paths, _shapes(abstract))  # before any array
         args = {name: ocp.args.StandardRestore(targets[name]) for name in items}
-        restored = self._manager.restore(
-            int(step), args=ocp.args.Composite(meta=ocp.args.JsonRestore(), **args)
-        )
-        meta = dict(restored["meta"])
-        if meta.get("paths") != paths:
-            raise ValueError(
-                f"checkpoint {self.directory / str(step)} does not match this "
-                "configuration's training state (different tasks, seeds or networks?)"
-            )
+        restored = self._manager.restore(int(step), args=ocp.args.Composite(**args))
         values = {}
         for name in items:
             values.update(restored[name])
@@ -114,5 +124,116 @@ class Checkpointer:
                 leaves.append(values.get(f"{i:05d}", leaf))
         return jax.tree_util.tree_unflatten(treedef, leaves), meta
 
+    def _matching_meta(self, step: int, paths: list[str], shapes: list) -> dict[str, Any]:
+        """The step's meta, read alone; :class:`CheckpointMismatch` if it describes
+        another training state (checkpoints older than the ``shapes`` entry are
+        checked by their leaf paths only)."""
+        restored = self._manager.restore(
+            int(step), args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        meta = dict(restored["meta"])
+        if meta.get("paths") != paths or meta.get("shapes", shapes) != shapes:
+            raise CheckpointMismatch(
+                f"checkpoint {self.directory / str(step)} does not match this "
+                "configuration's training state (different tasks, seeds or networks?)"
+            )
+        return meta
+
+    def restore_latest(
+        self, abstract: Any, items: Iterable[str] = ITEMS, log=None, set_aside: bool = True
+    ) -> tuple[int, Any, dict[str, Any]] | None:
+        """``(step, state, meta)`` of the newest checkpoint that can be read, or None
+        when there is none at all. An unreadable one is reported through ``log``
+        (stderr by default) and the next older one is tried; with ``set_aside`` (a run
+        that goes on and will save that step again) the damaged one is renamed
+        ``damaged-STEP`` first."""
+        log = log or (lambda message: print(message, file=sys.stderr))
+        steps = sorted(self.all_steps(), reverse=True)
+        _silence_abandoned_reads()  # a failing read reports from other threads at once
+        first_error = None
+        for i, step in enumerate(steps):
+            try:
+                state, meta = self.restore(step, abstract, items)
+            except CheckpointMismatch:
+                raise
+            except Exception as err:  # orbax/tensorstore: ValueError, OSError, ...
+                why = _first_line(err)
+                first_error = first_error or f"checkpoint {step}: {why}"
+                if i + 1 < len(steps):
+                    moved = f"moved to {self._set_aside(step).name}, " if set_aside else ""
+                    log(f"checkpoint {self.directory / str(step)} cannot be read ({why}); "
+                        f"{moved}trying checkpoint {steps[i + 1]}")
+                continue
+            return step, state, meta
+        if first_error is not None:
+            raise CheckpointError(f"no checkpoint in {self.directory} can be read "
+                                  f"(newest, {first_error})")
+        return None
+
+    def _set_aside(self, step: int) -> Path:
+        """Renames a damaged step out of orbax's sight (kept, for a look), so that the
+        resumed run can save that step again."""
+        aside = self.directory / f"damaged-{step}"
+        n = 1
+        while aside.exists():
+            n += 1
+            aside = self.directory / f"damaged-{step}-{n}"
+        (self.directory / str(step)).rename(aside)
+        self._manager.reload()
+        return aside
+
     def close(self) -> None:
         self._manager.close()
+
+
+def _silence_abandoned_reads() -> None:
+    """After a failed orbax read, every other pending tensorstore read of that
+    checkpoint fails too and reports itself -- from other threads, at garbage
+    collection, long after the restore returned: thousands of lines for one damaged
+    file. :meth:`Checkpointer.restore_latest` says it once instead, so those reports
+    (orbax's abandoned read coroutines, their futures, and their callbacks into the
+    closed event loop) are dropped in a process that restores; nothing else is."""
+    global _SILENCED
+    if _SILENCED:
+        return
+    _SILENCED = True
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        if "_read_array_index_and_device_put" in repr(unraisable.object) \
+                or _is_callback_into_closed_loop(unraisable):
+            return
+        previous(unraisable)
+
+    sys.unraisablehook = hook
+    warnings.filterwarnings(
+        "ignore", "coroutine '_read_array_index_and_device_put' was never awaited")
+    logging.getLogger("asyncio").addFilter(
+        lambda record: not ("never retrieved" in record.getMessage()
+                            and "TensorStore" in str(record.exc_info or record.getMessage())
+                            or "OCDBT" in record.getMessage()))
+
+
+_SILENCED = False
+
+
+def _is_callback_into_closed_loop(unraisable) -> bool:
+    if str(unraisable.exc_value) != "Event loop is closed":
+        return False
+    tb = unraisable.exc_traceback
+    while tb is not None:
+        if tb.tb_frame.f_code.co_name == "call_soon_threadsafe":
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _shapes(tree: Any) -> list[list[int]]:
+    return [list(np.shape(leaf)) for leaf in jax.tree.leaves(tree)]
+
+
+def _first_line(err: BaseException) -> str:
+    """The first line of the innermost cause (orbax wraps tensorstore's own message)."""
+    while err.__cause__ is not None or err.__context__ is not None:
+        err = err.__cause__ or err.__context__
+    text = str(err).strip().splitlines()
+    return (text[0] if text else type(err).__name__)[:240]

@@ -33,12 +33,15 @@ def load_policy(run_dir: Path, step: int | None = None):
     trainer, abstract = _trainer_and_abstract_state(config)
     ckpt = Checkpointer(run_dir / "checkpoints", keep=config.log.keep_checkpoints)
     try:
-        step = ckpt.latest_step() if step is None else step
         if step is None:
-            raise cfg.ConfigError(f"{run_dir} has no checkpoint yet")
-        if step not in ckpt.all_steps():
-            raise cfg.ConfigError(f"{run_dir} has no checkpoint at step {step}")
-        state, _ = ckpt.restore(step, abstract, items=("state",))
+            restored = ckpt.restore_latest(abstract, items=("state",), set_aside=False)
+            if restored is None:
+                raise cfg.ConfigError(f"{run_dir} has no checkpoint yet")
+            step, state, _ = restored
+        else:
+            if step not in ckpt.all_steps():
+                raise cfg.ConfigError(f"{run_dir} has no checkpoint at step {step}")
+            state, _ = ckpt.restore(step, abstract, items=("state",))
     finally:
         ckpt.close()
     return config, trainer, state.seeds.sac, step

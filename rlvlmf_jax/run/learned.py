@@ -67,9 +67,9 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     ckpt = Checkpointer(run_dir / "checkpoints", keep=config.log.keep_checkpoints)
     key = jax.random.PRNGKey(config.seed)
     k_loop = jax.random.fold_in(key, _LOOP_STREAM)
-    start = ckpt.latest_step() if resume else None
-    if start is not None:
-        state, meta = ckpt.restore(start, abstract_state(algo, config))
+    restored = ckpt.restore_latest(abstract_state(algo, config)) if resume else None
+    if restored is not None:
+        _, state, meta = restored
         progress = LoopProgress.from_dict(meta["loop"])
     else:
         state, progress = algo.init(key, config.seeds)

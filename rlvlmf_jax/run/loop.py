@@ -140,9 +140,9 @@ def train(
     trainer = make_trainer(config, task)
     _prepare_dir(run_dir, config, resume, trainer)
     ckpt = Checkpointer(run_dir / "checkpoints", keep=config.log.keep_checkpoints)
-    start = ckpt.latest_step() if resume else None
-    if start is not None:
-        state, _ = ckpt.restore(start, abstract_state(trainer, config))
+    restored = ckpt.restore_latest(abstract_state(trainer, config)) if resume else None
+    if restored is not None:
+        _, state, _ = restored
     else:
         state = trainer.init(jax.random.PRNGKey(config.seed), config.seeds)
     state = sharding.shard_seeds(state, config.seeds)  # over every device; none on one

@@ -173,11 +173,13 @@ def _train(args) -> int:
     from rlvlmf_jax.oracle.config import OracleConfigError
     from rlvlmf_jax.errors import TrainingDiverged
     from rlvlmf_jax.oracle.transport import FatalOracleError
+    from rlvlmf_jax.run.checkpoint import CheckpointError
 
     enable_compile_cache()
     try:
         result = loop.train(config, run_dir, resume=bool(args.resume))
-    except (cfg.ConfigError, OracleConfigError, FatalOracleError, TrainingDiverged) as err:
+    except (cfg.ConfigError, OracleConfigError, FatalOracleError, TrainingDiverged,
+            CheckpointError) as err:
         where = f" (run directory: {run_dir})" if run_dir.exists() else ""
         raise UsageError(f"{err}{where}") from None
     print(f"run directory: {run_dir}")
@@ -232,6 +234,8 @@ def _eval(args) -> int:
     run_dir = Path(args.run_dir)
     if not (run_dir / "config.json").is_file():
         raise UsageError(f"{run_dir} holds no run (no config.json)")
+    from rlvlmf_jax.run.checkpoint import CheckpointError
+
     enable_compile_cache()
     try:
         results, problems = evaluate.run_eval(
@@ -242,7 +246,7 @@ def _eval(args) -> int:
             seed_index=args.seed_index,
             size=args.size,
         )
-    except cfg.ConfigError as err:
+    except (cfg.ConfigError, CheckpointError) as err:
         raise UsageError(str(err)) from None
     print(evaluate.format_results(results))
     print(f"wrote {run_dir / 'eval'}")
