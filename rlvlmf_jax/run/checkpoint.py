@@ -207,13 +207,16 @@ def _silence_abandoned_reads() -> None:
     sys.unraisablehook = hook
     warnings.filterwarnings(
         "ignore", "coroutine '_read_array_index_and_device_put' was never awaited")
-    logging.getLogger("asyncio").addFilter(
-        lambda record: not ("never retrieved" in record.getMessage()
-                            and "TensorStore" in str(record.exc_info or record.getMessage())
-                            or "OCDBT" in record.getMessage()))
+    logging.getLogger("asyncio").addFilter(_keep_unless_abandoned_read)
 
 
 _SILENCED = False
+
+
+def _keep_unless_abandoned_read(record: logging.LogRecord) -> bool:
+    """asyncio's "Future exception was never retrieved" for a tensorstore read: drop."""
+    text = record.getMessage() + str(record.exc_info)
+    return not ("never retrieved" in text and ("OCDBT" in text or "TensorStore" in text))
 
 
 def _is_callback_into_closed_loop(unraisable) -> bool:
