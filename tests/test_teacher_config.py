@@ -155,6 +155,27 @@ def test_sessions_overlap_but_come_back_in_order():
         pipe.close()
 
 
+def test_async_labels_enter_the_chunk_after_next_however_fast_the_oracle():
+    """An instant oracle's labels are ready at the very next boundary, but come back
+    only at the one after (they overlap one chunk): timing never decides where."""
+    pipe = LabelPipeline(GTPreference(), budget=100, queries_per_session=3)
+    try:
+        pipe.collect()  # the boundary before the session is sent
+        _send(pipe, value=1.0)
+        time.sleep(0.1)  # long done
+        assert pipe.collect() == [] and pipe.in_flight == 1
+        (batch,) = pipe.collect()
+        assert batch.frames_0["x"][0, 0, 0] == 1.0
+    finally:
+        pipe.close()
+    sync = LabelPipeline(GTPreference(), budget=100, queries_per_session=3, synchronous=True)
+    try:
+        _send(sync, value=2.0)
+        assert len(sync.collect()) == 1  # synchronous: the next chunk already
+    finally:
+        sync.close()
+
+
 def test_label_accuracy_by_gap_matches_a_hand_count():
     table = {  # gaps 0.05, 0.05, 0.15, 0.95, 0.95 over a range of 1
         "label": np.array([1.0, -1.0, 0.0, 1.0, 0.5]),

@@ -3,8 +3,10 @@
 One feedback session: the compiled chunk picks ``M`` pairs per seed and returns their
 frame states and images rendered at the oracle's size. :class:`LabelPipeline` hands
 them to the oracle on a worker thread (the device-to-host copy happens there too) and
-training continues; a later chunk receives the finished sessions' labels as one padded,
-masked :class:`~rlvlmf_jax.pebble.preferences.LabelledPairs`. With
+training continues; the chunk after the next one (or a later one, if the oracle is
+still busy then) receives the finished sessions' labels as one padded, masked
+:class:`~rlvlmf_jax.pebble.preferences.LabelledPairs`, so that how fast the oracle is
+never decides where its labels land. With
 ``synchronous=True`` every session is labelled before ``send`` returns, so tests and
 reproducible runs see each label in the very next chunk.
 
@@ -37,6 +39,7 @@ class Session:
     progress_1: np.ndarray  # [S, M]
     sent: int  # pairs per seed actually sent (<= M, the rest is budget padding)
     future: cf.Future
+    sent_after: int = 0  # how many collects had happened when it was sent
 
 
 def _to_trainer_labels(labels: np.ndarray) -> np.ndarray:
@@ -61,6 +64,7 @@ class LabelPipeline:
         self.reasons: collections.Counter[str] = collections.Counter()
         self._reasons_lock = threading.Lock()
         self._in_flight: collections.deque[Session] = collections.deque()
+        self._collects = 0
         # Several sessions may be out at once, so an oracle that is slower than one
         # session per interval (a VLM at its concurrency limit) works through a queue
         # instead of a backlog that only one thread drains; labels still come back in
@@ -87,7 +91,7 @@ class LabelPipeline:
             return 0
         self.sent_per_seed += n
         future = self._executor.submit(self._label, images_0, images_1, progress_0, progress_1, n)
-        session = Session(frames_0, frames_1, progress_0, progress_1, n, future)
+        session = Session(frames_0, frames_1, progress_0, progress_1, n, future, self._collects)
         self._in_flight.append(session)
         if self.synchronous:
             future.result()
@@ -111,17 +115,27 @@ class LabelPipeline:
         Rows beyond what was sent (the budget's last session) are masked out, so every
         batch has the same shape and the device-side ``add`` compiles once. Sessions
         are returned in the order they were sent; a later one never overtakes.
+
+        Call once per chunk boundary. Asynchronous sessions come back no sooner than
+        the second call after they were sent: their labels are made while the next
+        chunk trains, and enter the one after it. Were the first call allowed, a fast
+        oracle would race the host loop for it, and a run's labels -- and so its
+        result -- would depend on timing.
         """
-        done = []
-        while self._in_flight and self._in_flight[0].future.done():
-            done.append(self._as_pairs(self._in_flight.popleft()))
-        return done
+        self._collects += 1
+        return self._pop_done(lambda s: self.synchronous or self._collects - s.sent_after >= 2)
 
     def drain(self) -> list[LabelledPairs]:
         """Waits for every session in flight (end of a run, or before a checkpoint)."""
         for session in self._in_flight:
             session.future.result()
-        return self.collect()
+        return self._pop_done(lambda s: True)
+
+    def _pop_done(self, ready) -> list[LabelledPairs]:
+        done = []
+        while self._in_flight and ready(self._in_flight[0]) and self._in_flight[0].future.done():
+            done.append(self._as_pairs(self._in_flight.popleft()))
+        return done
 
     def _as_pairs(self, session: Session) -> LabelledPairs:
         labels = session.future.result()  # [S, n]; re-raises a worker error here

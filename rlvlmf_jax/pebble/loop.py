@@ -10,8 +10,9 @@ Phases per seed (PEBBLE, the paper's Algorithm 1):
    Labels that came back are stored, the reward ensemble is fitted, and the whole
    replay is relabelled, before the next chunk. SAC trains on the learned reward.
 
-Nothing here waits on the oracle unless ``synchronous`` is set (tests, reproducible
-runs): labels enter the first chunk boundary after they arrive.
+Nothing here waits on the oracle unless ``synchronous`` is set (tests): a session's
+labels are made while the next chunk trains and enter at the boundary after it, or at
+the first one after that where they are back.
 
 :meth:`RLVLMF.run` is the whole loop in one call; :meth:`RLVLMF.advance` is one chunk
 of it, for hosts that log, evaluate and checkpoint in between

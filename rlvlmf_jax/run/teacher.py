@@ -33,8 +33,9 @@ class TeacherConfig:
     kind: str = "simulated-vlm"
     """Who labels the pairs: gt | simulated-vlm | mock-vlm | vlm."""
     synchronous: bool = False
-    """Wait for every session's labels before the next chunk (reproducible runs); by
-    default labels arrive at the first chunk boundary after they are ready."""
+    """Wait for every session's labels before the next chunk (tests); by default they
+    are made while the next chunk trains and enter at the boundary after it (later
+    only if the teacher is still busy then)."""
     seed: int = 0
     """Seed of the scripted teachers' randomness (the run's seed is added)."""
     beta: float = math.inf
