@@ -95,6 +95,7 @@ class VLMOracle:
         self._sessions = 0
         self._fatal: FatalOracleError | None = None
         self._failures_in_a_row = 0
+        self._failures_lock = threading.Lock()
         self._closing = False
         self._batches: list[Batch] = []
         self._batches_lock = threading.Lock()
@@ -361,7 +362,7 @@ class VLMOracle:
         """Counts a query that got no answer (``err``) or resets the count (None); past
         ``max_failures_in_a_row`` the oracle stops, and this query's batch fails."""
         limit = self.config.max_failures_in_a_row
-        with self._budget_lock:
+        with self._failures_lock:
             self._failures_in_a_row = 0 if err is None else self._failures_in_a_row + 1
             if err is None or not limit or self._failures_in_a_row < limit:
                 return
