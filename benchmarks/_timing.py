@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import time
 
-import jax
 import numpy as np
 
 
 def device_name() -> str:
     """``platform:kind (N device(s), jax V)``, the line every result file is labelled with."""
+    import jax  # here, so that launchers such as metaworld_sac_gt.py never start jax
+
     d = jax.devices()[0]
     kind = getattr(d, "device_kind", d.platform)
     return f"{d.platform}:{kind} ({jax.device_count()} device(s), jax {jax.__version__})"
@@ -32,3 +33,13 @@ def timed(fn, repeats: int) -> tuple[float, float]:
         fn()
         best = min(best, time.perf_counter() - start)
     return first, best
+
+
+def fill_defaults(args, full: dict, quick: dict) -> None:
+    """Set each argument the user left at ``None`` to its ``--quick`` or full-size default.
+
+    A benchmark's arguments default to ``None`` so that ``--quick`` changes only what
+    was not given: ``--quick --steps 9000`` runs 9000 steps at smoke size."""
+    for name, value in (quick if args.quick else full).items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)

@@ -39,6 +39,7 @@ from brax.envs.base import Env, State
 from brax.training.agents.sac import networks as sac_networks
 from brax.training.agents.sac import train as sac
 
+from _timing import fill_defaults  # benchmarks/_timing.py
 from rlvlmf_jax.run import config as cfg
 
 _TASK_KEYS = ("steps", "truncation", "progress", "success")
@@ -121,20 +122,23 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="cartpole")
     p.add_argument("--preset", default="cartpole", help="hyperparameters from this preset")
-    p.add_argument("--steps", type=int, default=1_000_000, help="environment steps")
+    p.add_argument("--steps", type=int, help="environment steps (default: 1M; --quick: 4000)")
     p.add_argument("--num-envs", type=int, help="parallel envs (default: the preset's)")
-    p.add_argument("--num-evals", type=int, default=10, help="brax evaluations (epochs)")
+    p.add_argument("--num-evals", type=int,
+                   help="brax evaluations, i.e. epochs (default: 10; --quick: 2)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny CPU smoke run: other defaults, what you pass still wins")
     p.add_argument("--out", help="write JSON results here")
     args = p.parse_args(argv)
     _shim_jax_for_brax()
 
     from rlvlmf_jax import envs
 
+    fill_defaults(args, full={"steps": 1_000_000, "num_evals": 10},
+                  quick={"steps": 4000, "num_evals": 2})
     overrides = {}
     if args.quick:
-        args.steps, args.num_evals = 4000, 2
         overrides = {"sac.actor_hidden": "64,64", "sac.critic_hidden": "64,64",
                      "sac.batch_size": 64, "train.num_envs": 8}
     overrides.update({"steps": args.steps, "train.chunk_steps": args.steps})  # no chunks here

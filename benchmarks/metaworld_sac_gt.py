@@ -25,6 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _timing import fill_defaults  # benchmarks/_timing.py
+
 TASKS = ("drawer-open", "soccer", "sweep-into")
 
 
@@ -77,18 +79,21 @@ def plot(results: dict, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
-    p.add_argument("--steps", type=int, default=1_000_000, help="env steps per task")
-    p.add_argument("--eval-every", type=int, default=50_000)
+    p.add_argument("--tasks", nargs="+", choices=TASKS,
+                   help="default: all three; --quick: the first")
+    p.add_argument("--steps", type=int, help="env steps per task (default: 1M; --quick: 400)")
+    p.add_argument("--eval-every", type=int, help="default: 50000; --quick: 200")
     p.add_argument("--limit", type=float, default=None, help="seconds per run, then stop")
     p.add_argument("--work", help="run directories here (default: a temporary folder)")
-    p.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny CPU smoke run: other defaults, what you pass still wins")
     p.add_argument("--out", help="JSON here; the PNG next to it")
     p.add_argument("overrides", nargs="*", help="config overrides for every run")
     args = p.parse_args(argv)
+    fill_defaults(args, full={"tasks": list(TASKS), "steps": 1_000_000, "eval_every": 50_000},
+                  quick={"tasks": list(TASKS[:1]), "steps": 400, "eval_every": 200})
     extra = list(args.overrides)
     if args.quick:
-        args.tasks, args.steps, args.eval_every = args.tasks[:1], 400, 200
         extra = ["sac.actor_hidden=32,32", "sac.critic_hidden=32,32", "sac.batch_size=32",
                  "train.num_envs=2", "train.learning_starts=100", "train.chunk_steps=200",
                  "train.buffer_capacity=1000", "eval.episodes=1", *extra]

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from _timing import fill_defaults  # benchmarks/_timing.py
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run.learned import train_learned
 from rlvlmf_jax.run.logger import read
@@ -106,9 +107,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     overrides = cfg.parse_overrides(args.overrides)
-    defaults = ("cartpole_cpu", 5000, "0,0.05") if args.quick else ("cartpole", 1_000_000, "0,2")
-    preset, args.steps, args.latencies = (given if given is not None else default for given, default
-                                          in zip((args.preset, args.steps, args.latencies), defaults))
+    fill_defaults(args, full={"preset": "cartpole", "steps": 1_000_000, "latencies": "0,2"},
+                  quick={"preset": "cartpole_cpu", "steps": 5000, "latencies": "0,0.05"})
+    preset = args.preset
     overrides = {"steps": args.steps, "seeds": args.seeds, "oracle.kind": "gt",
                  "log.progress": "false", "log.tensorboard": "false",
                  "log.checkpoint_every": 0, "eval.every": 0, **overrides}

@@ -37,6 +37,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from _timing import fill_defaults  # benchmarks/_timing.py
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop
 from rlvlmf_jax.sac import Trainer, rollout
@@ -146,26 +147,31 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="cartpole")
     p.add_argument("--preset", default="cartpole", help="networks and batch from this preset")
-    p.add_argument("--envs", default="16,64,256", help="num_envs values")
-    p.add_argument("--utd", default="1,0.25", help="updates_per_step values")
-    p.add_argument("--seeds", default="1,16", help="seed counts")
-    p.add_argument("--chunk-steps", type=int, default=4096, help="env steps per seed per chunk")
-    p.add_argument("--chunks", type=int, default=3, help="timed chunks per configuration")
+    p.add_argument("--envs", help="num_envs values (default: 16,64,256; --quick: 8)")
+    p.add_argument("--utd", help="updates_per_step values (default: 1,0.25; --quick: 0.5)")
+    p.add_argument("--seeds", help="seed counts (default: 1,16; --quick: 1,4, with --e2e 1,2)")
+    p.add_argument("--chunk-steps", type=int,
+                   help="env steps per seed per chunk (default: 4096; --quick: 64)")
+    p.add_argument("--chunks", type=int,
+                   help="timed chunks per configuration (default: 3; --quick: 2)")
     p.add_argument("--e2e", action="store_true", help="whole training runs instead of the grid")
-    p.add_argument("--steps", type=int, default=1_000_000, help="--e2e: env steps per seed")
-    p.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
+    p.add_argument("--steps", type=int,
+                   help="--e2e: env steps per seed (default: 1M; --quick: 4096)")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny CPU smoke run: other defaults, what you pass still wins")
     p.add_argument("--out", help="write JSON results here")
     p.add_argument("overrides", nargs="*", help="config overrides, section.key=value")
     args = p.parse_args(argv)
 
+    fill_defaults(args, full={"envs": "16,64,256", "utd": "1,0.25", "seeds": "1,16",
+                              "chunk_steps": 4096, "chunks": 3, "steps": 1_000_000},
+                  quick={"envs": "8", "utd": "0.5", "seeds": "1,2" if args.e2e else "1,4",
+                         "chunk_steps": 64, "chunks": 2, "steps": 4096})
     overrides = cfg.parse_overrides(args.overrides)
     if args.quick:
         overrides = {"sac.actor_hidden": "64,64", "sac.critic_hidden": "64,64",
                      "sac.batch_size": 64, **overrides}
-        args.envs, args.utd, args.seeds = "8", "0.5", "1,4"
-        args.chunk_steps, args.chunks = 64, 2
         if args.e2e:
-            args.steps, args.seeds = 4096, "1,2"
             overrides = {"train.chunk_steps": 1024, "eval.every": 0, **overrides}
     overrides.setdefault("log.progress", "false")
     if args.e2e:
