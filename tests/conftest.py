@@ -53,6 +53,28 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
+# The CLI's smallest learner on a probe task: the `rlvlmf train` plumbing tests of
+# test_train_cli.py and test_divergence.py (the same programs as test_train_resume.py's).
+TINY_PROBE_CLI = (
+    "sac.actor_hidden=8,8",
+    "sac.critic_hidden=[8, 8]",
+    "sac.batch_size=16",
+    "train.num_envs=4",
+    "train.updates_per_step=0.5",
+    "train.learning_starts=40",
+    "train.buffer_capacity=100",
+    "train.chunk_steps=40",
+    "eval.episodes=3",
+    "log.progress=false",
+)
+
+
+@pytest.fixture(scope="session")
+def tiny_cli() -> list[str]:
+    """:data:`TINY_PROBE_CLI` as ``section.key=value`` arguments for ``rlvlmf train``."""
+    return list(TINY_PROBE_CLI)
+
+
 TINY_SWEEP = Path(__file__).resolve().parents[1] / "configs" / "sweeps" / "tiny_cpu.toml"
 
 

@@ -15,12 +15,6 @@ from rlvlmf_jax.sac import probes
 
 probes.register()
 
-# test_train_cli.py's learner and schedule: one pytest process shares their programs
-TINY = ["sac.actor_hidden=8,8", "sac.critic_hidden=[8, 8]", "sac.batch_size=16",
-        "train.num_envs=4", "train.updates_per_step=0.5", "train.learning_starts=40",
-        "train.buffer_capacity=100", "train.chunk_steps=40", "eval.episodes=3",
-        "log.progress=false"]
-
 
 def _sac(actor, critic, log_alpha):
     return types.SimpleNamespace(actor_params={"w": np.asarray(actor, np.float32)},
@@ -64,22 +58,23 @@ def _diverge(seeds_bad):
     return fake
 
 
-def test_one_diverged_seed_is_reported_and_the_others_train_on(tmp_path, monkeypatch, capsys):
+def test_one_diverged_seed_is_reported_and_the_others_train_on(tmp_path, monkeypatch, capsys,
+                                                              tiny_cli):
     monkeypatch.setattr(divergence, "finite_per_seed", _diverge([1]))
     out = tmp_path / "run"
     assert cli.main(["train", "probe-point-wall", "--reward", "sparse", "--seeds", "2",
-                     "--steps", "80", "--out", str(out), *TINY]) == 0
+                     "--steps", "80", "--out", str(out), *tiny_cli]) == 0
     assert "seed 1 diverged by step 40" in capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["diverged_at_step"] == [None, 40]
 
 
 def test_a_run_whose_seeds_all_diverged_stops_without_a_checkpoint(tmp_path, monkeypatch,
-                                                                  capsys):
+                                                                  capsys, tiny_cli):
     monkeypatch.setattr(divergence, "finite_per_seed", _diverge([0, 1]))
     out = tmp_path / "run"
     assert cli.main(["train", "probe-point-wall", "--reward", "sparse", "--seeds", "2",
-                     "--steps", "80", "--out", str(out), *TINY]) == 2
+                     "--steps", "80", "--out", str(out), *tiny_cli]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "every seed diverged" in err and str(out) in err, err
     assert not (out / "summary.json").exists()

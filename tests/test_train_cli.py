@@ -12,28 +12,12 @@ from rlvlmf_jax.sac import probes
 
 probes.register()
 
-# The same learner and schedule as test_train_resume.py, so that in one pytest
-# process both share one trainer and its compiled programs.
-TINY = [
-    "sac.actor_hidden=8,8",
-    "sac.critic_hidden=[8, 8]",
-    "sac.batch_size=16",
-    "train.num_envs=4",
-    "train.updates_per_step=0.5",
-    "train.learning_starts=40",
-    "train.buffer_capacity=100",
-    "train.chunk_steps=40",
-    "eval.episodes=3",
-    "log.progress=false",
-]
-
-
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
+def run_dir(tmp_path_factory, tiny_cli):
     out = tmp_path_factory.mktemp("cli") / "run"
     # Overrides on both sides of the options.
-    argv = ["train", "probe-point-wall", TINY[0], "--reward", "sparse", "--seeds", "2",
-            "--steps", "80", "--out", str(out), *TINY[1:]]
+    argv = ["train", "probe-point-wall", tiny_cli[0], "--reward", "sparse", "--seeds", "2",
+            "--steps", "80", "--out", str(out), *tiny_cli[1:]]
     assert cli.main(argv) == 0
     return out
 
@@ -126,10 +110,10 @@ def _damage(checkpoint):
         f.write_bytes(f.read_bytes()[:10])
 
 
-def test_resume_skips_a_damaged_checkpoint_for_the_one_before(tmp_path, capsys):
+def test_resume_skips_a_damaged_checkpoint_for_the_one_before(tmp_path, capsys, tiny_cli):
     out = tmp_path / "run"
     argv = ["train", "probe-point-wall", "--reward", "sparse", "--seeds", "2", "--out",
-            str(out), *TINY, "log.checkpoint_every=40"]
+            str(out), *tiny_cli, "log.checkpoint_every=40"]
     assert cli.main([*argv, "--steps", "120"]) == 0
     _damage(out / "checkpoints" / "120")
     capsys.readouterr()
@@ -143,10 +127,10 @@ def test_resume_skips_a_damaged_checkpoint_for_the_one_before(tmp_path, capsys):
     assert [r["step"] for r in records if "train/episodes" in r] == [40, 80, 120, 160]
 
 
-def test_no_readable_checkpoint_is_one_line(tmp_path, capsys):
+def test_no_readable_checkpoint_is_one_line(tmp_path, capsys, tiny_cli):
     out = tmp_path / "run"
     assert cli.main(["train", "probe-point-wall", "--reward", "sparse", "--steps", "40",
-                     "--out", str(out), *TINY]) == 0
+                     "--out", str(out), *tiny_cli]) == 0
     _damage(out / "checkpoints" / "40")
     capsys.readouterr()
     for argv in (["train", "--resume", str(out), "--steps", "80"], ["eval", str(out), "--no-gif"]):
