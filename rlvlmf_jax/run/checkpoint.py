@@ -38,6 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from rlvlmf_jax.errors import note
+
 ITEMS = ("state", "replay")
 
 
@@ -146,7 +148,7 @@ class Checkpointer:
         (stderr by default) and the next older one is tried; with ``set_aside`` (a run
         that goes on and will save that step again) the damaged one is renamed
         ``damaged-STEP`` first."""
-        log = log or (lambda message: print(message, file=sys.stderr))
+        log = log or note
         steps = sorted(self.all_steps(), reverse=True)
         _silence_abandoned_reads()  # a failing read reports from other threads at once
         first_error = None

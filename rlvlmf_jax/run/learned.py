@@ -28,9 +28,9 @@ from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop as gt_loop
 from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
-from rlvlmf_jax.sac.divergence import DivergenceWatch
 from rlvlmf_jax.run.logger import MetricsLogger, summarize
 from rlvlmf_jax.run.teacher import check_teacher, make_teacher
+from rlvlmf_jax.sac.divergence import DivergenceWatch
 
 _LOOP_STREAM = 0x100F  # fold_in tag of the loop's keys (sessions, learning, resets)
 

@@ -31,8 +31,8 @@ import numpy as np
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
-from rlvlmf_jax.sac.divergence import DivergenceWatch
 from rlvlmf_jax.run.logger import MetricsLogger, summarize
+from rlvlmf_jax.sac.divergence import DivergenceWatch
 from rlvlmf_jax.sac.rollout import REWARD_SOURCES
 from rlvlmf_jax.sac.training import Trainer, TrainState
 

@@ -24,14 +24,13 @@ then spans every process's devices. Multi-host runs are untested here (no cluste
 from __future__ import annotations
 
 import os
-import sys
 from typing import Any
 
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from rlvlmf_jax.errors import UsageError
+from rlvlmf_jax.errors import UsageError, note
 
 AXIS = "seed"
 ENV_MODE = "RLVLMF_SHARDING"  # auto (default) | strict | off
@@ -69,7 +68,7 @@ def seed_devices(seeds: int, devices: list | None = None, log=None) -> list:
         raise UsageError(f"{seeds} seeds do not divide over {len(devices)} devices "
                          f"(use a multiple of {len(devices)}, or unset {ENV_MODE}=strict)")
     used = max(n for n in range(1, len(devices) + 1) if seeds % n == 0)
-    (log or _stderr)(f"sharding: {seeds} seeds do not divide over {len(devices)} devices; "
+    (log or note)(f"sharding: {seeds} seeds do not divide over {len(devices)} devices; "
                      f"using {used}" + (" (no sharding)" if used == 1 else ""))
     return devices[:used] if used > 1 else []
 
@@ -104,6 +103,3 @@ def describe(state: Any) -> str:
     devices = sorted(leaf.sharding.device_set, key=lambda d: d.id)
     return f"{len(devices)} x {devices[0].device_kind}"
 
-
-def _stderr(message: str) -> None:
-    print(message, file=sys.stderr)

@@ -39,13 +39,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import time
 import tomllib
 from pathlib import Path
 from typing import Any
 
-from rlvlmf_jax.errors import TrainingDiverged
+from rlvlmf_jax.errors import TrainingDiverged, note
 from rlvlmf_jax.run import config as cfg
 
 METAWORLD = ("drawer-open", "soccer", "sweep-into")
@@ -208,7 +207,7 @@ def run(sweep: Sweep, out: Path | str, *, log=None) -> list[dict[str, Any]]:
     the per-run records."""
     from rlvlmf_jax.run.loop import train
 
-    log = log or (lambda m: print(m, file=sys.stderr))
+    log = log or note
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     records = []

@@ -170,8 +170,8 @@ def _train(args) -> int:
 
     from rlvlmf_jax.run import loop
 
-    from rlvlmf_jax.oracle.config import OracleConfigError
     from rlvlmf_jax.errors import TrainingDiverged
+    from rlvlmf_jax.oracle.config import OracleConfigError
     from rlvlmf_jax.oracle.transport import FatalOracleError
     from rlvlmf_jax.run.checkpoint import CheckpointError
 

@@ -14,14 +14,13 @@ diverged state, so ``--resume`` restarts from the last finite one.
 
 from __future__ import annotations
 
-import sys
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rlvlmf_jax.errors import TrainingDiverged
+from rlvlmf_jax.errors import TrainingDiverged, note
 
 
 def finite_per_seed(sac: Any) -> jax.Array:
@@ -42,7 +41,7 @@ class DivergenceWatch:
     def __init__(self, seeds: int, log: Callable[[str], None] | None = None):
         self.seeds = seeds
         self.at_step: dict[int, int] = {}
-        self._log = log or (lambda message: print(message, file=sys.stderr))
+        self._log = log or note
 
     def check(self, sac: Any, env_steps: int) -> None:
         """Call after each chunk with ``state.seeds.sac``; raises when no seed is left."""
