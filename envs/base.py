@@ -85,7 +85,9 @@ class Task(Env):
 
     def __init__(self, xml: str, n_substeps: int):
         self.mj_model = mujoco.MjModel.from_xml_string(xml)
-        self.mjx_model = mjx.put_model(self.mj_model)
+        # this process's device: MJX's default, jax.devices()[0], is process 0's alone
+        # when several processes share a run (sharding.maybe_initialize_distributed)
+        self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.n_substeps = n_substeps
         self._renderers: dict[tuple, Renderer] = {}
 
@@ -97,7 +99,8 @@ class Task(Env):
     # ---------------------------------------------------------------- brax interface
     @property
     def observation_size(self) -> int:
-        return int(self._observe(mjx.make_data(self.mjx_model)).shape[-1])
+        data = mjx.make_data(self.mjx_model, device=jax.local_devices()[0])
+        return int(self._observe(data).shape[-1])
 
     @property
     def action_size(self) -> int:

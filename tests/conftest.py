@@ -37,7 +37,7 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # XLA cache (2026-12-18); a module missing from the list only runs later, never wrongly.
 LONGEST_FIRST = (
     "test_sweep.py",  # ~300 s: the tiny sweep, VLM-Score
-    "test_sweep_sharding.py",  # ~180 s
+    "test_sweep_sharding.py",  # ~180 s before it also ran two processes
     "test_learned_run.py",  # ~290 s: the CLI learning test, resume, RLVLMF.run
     "test_metaworld.py",  # ~100 s
     "test_train_cartpole.py",  # ~85 s
@@ -93,17 +93,28 @@ def tiny_overrides() -> dict:
 PLUMBING_XLA_FLAGS = "--xla_backend_optimization_level=0"
 
 
+def plumbing_env(xla_flags: str = "", **extra: str) -> dict[str, str]:
+    """The environment of a child process compiled for speed: CPU only, the caller's
+    XLA flags after the plumbing ones, and ``extra`` variables."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} {PLUMBING_XLA_FLAGS} {xla_flags}".strip()
+    return dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", **extra)
+
+
 def run_plumbing_child(args: list[str], *, cwd: Path, xla_flags: str = "",
                        timeout: float = 2400) -> subprocess.CompletedProcess:
     """``python ARGS`` in a child process compiled for speed (see above), CPU only, with
     the caller's XLA flags; raises with the child's stderr tail if it fails. The
     timeout only guards against a hang."""
-    flags = f"{os.environ.get('XLA_FLAGS', '')} {PLUMBING_XLA_FLAGS} {xla_flags}".strip()
-    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, *args], env=env, capture_output=True, text=True,
-                          timeout=timeout, cwd=cwd)
+    proc = subprocess.run([sys.executable, *args], env=plumbing_env(xla_flags),
+                          capture_output=True, text=True, timeout=timeout, cwd=cwd)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
+
+
+@pytest.fixture(scope="session")
+def plumbing_children_env():
+    """:func:`plumbing_env`, for tests that start several children at once."""
+    return plumbing_env
 
 
 @pytest.fixture(scope="session")

@@ -1,64 +1,150 @@
-"""Sharded seeds give the same per-seed results as unsharded ones: 4 CPU devices in a
-child process (XLA's device count is fixed when JAX starts). A file of its own so that
-pytest-xdist can run it beside the tiny sweep of tests/test_sweep.py."""
+"""Sharded seeds give the same per-seed results as unsharded ones, on one process and
+over two. Three child processes at once (XLA's device count is fixed when JAX
+starts): one with 4 CPU devices that runs the seeds unsharded and then sharded over
+its 4 devices; and the two processes of one run over ``jax.distributed`` with 2
+devices each (rlvlmf_jax.multihost), which also stops a GT run at a checkpoint and
+resumes it. A file of its own so that pytest-xdist can run it beside the tiny sweep
+of tests/test_sweep.py."""
 
 import json
 import math
+import socket
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
-_CHILD = """
+_SHARED = """
 import json, os, sys
 import jax
+from rlvlmf_jax import multihost
 from rlvlmf_jax.run import config as cfg, sharding
 from rlvlmf_jax.run.learned import make_algo
 from rlvlmf_jax.run.loop import train
 
-assert jax.device_count() == 4, jax.devices()
-overrides = json.loads(sys.argv[2])
-out = {}
-for mode in ("off", "auto"):
-    os.environ["RLVLMF_SHARDING"] = mode
+out_dir, overrides = sys.argv[1], json.loads(sys.argv[2])
+
+def per_seed_sums(tree):
+    return [float(abs(x).sum()) for x in multihost.to_host(jax.tree.leaves(tree))[0]]
+
+def learned_run(run_dir):
     config = cfg.resolve("cartpole", "learned", None, overrides)
-    result = train(config, f"{sys.argv[1]}/{mode}")
-    algo = make_algo(config)  # the run's own (cached): both modes share it
-    actor = jax.tree.leaves(result.state.seeds.sac.actor_params)
-    reward = jax.tree.leaves(result.state.seeds.reward_params.reward.params)
-    out[mode] = {
+    result = train(config, run_dir)
+    algo = make_algo(config)  # the run's own (cached): every run here shares it
+    return {
         "where": sharding.describe(result.state),
-        "seeds_on": json.load(open(f"{sys.argv[1]}/{mode}/summary.json"))["seeds_on"],
         "eval": {k: v.tolist() for k, v in result.final_eval.items()},
-        "actor": [float(abs(x).sum()) for x in jax.device_get(actor)[0]],
-        "reward": [float(abs(x).sum()) for x in jax.device_get(reward)[0]],
+        "actor": per_seed_sums(result.state.seeds.sac.actor_params),
+        "reward": per_seed_sums(result.state.seeds.reward_params.reward.params),
         "compiled": {"chunk": algo.trainer.chunk_compiles,
                      **{name: getattr(algo, name)._cache_size()
                         for name in ("refresh", "reset_critic", "learn", "queries")}}}
+"""
+
+_ONE_PROCESS = _SHARED + """
+assert jax.device_count() == 4, jax.devices()
+out = {}
+for mode in ("off", "auto"):
+    os.environ["RLVLMF_SHARDING"] = mode
+    out[mode] = learned_run(f"{out_dir}/{mode}")
+    out[mode]["seeds_on"] = json.load(open(f"{out_dir}/{mode}/summary.json"))["seeds_on"]
 print("RESULT " + json.dumps(out))
 """
 
+_TWO_PROCESSES = """
+from rlvlmf_jax.run import sharding
+sharding.maybe_initialize_distributed()  # RLVLMF_DISTRIBUTED=1
+""" + _SHARED + """
+assert (jax.process_count(), jax.local_device_count()) == (2, 2), jax.devices()
+gt = cfg.resolve("cartpole", "gt", None, dict(overrides, steps=300))
+whole = train(gt, f"{out_dir}/gt")
+part = cfg.apply(gt, {"steps": 200, "log.checkpoint_every": 100})
+train(part, f"{out_dir}/gt-resumed")
+resumed = train(cfg.apply(part, {"steps": 300}), f"{out_dir}/gt-resumed", resume=True)
+out = {"learned": learned_run(f"{out_dir}/learned"),
+       "gt": [per_seed_sums(r.state.seeds.sac.actor_params) for r in (whole, resumed)],
+       "gt_eval": [r.final_eval["eval/return"].tolist() for r in (whole, resumed)]}
+print(f"RESULT " + json.dumps(out))
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _results(procs, timeout: float = 2400) -> list[dict]:
+    """Each child's RESULT line, in the order given; all killed if one fails."""
+    try:
+        outs = [p.communicate(timeout=timeout) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    results = []
+    for p, (stdout, stderr) in zip(procs, outs):
+        assert p.returncode == 0, stderr[-3000:]
+        line = next(x for x in stdout.splitlines() if x.startswith("RESULT "))
+        results.append(json.loads(line[len("RESULT "):]))
+    return results
+
+
+def _records(run_dir) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
 
 @pytest.mark.slow
-def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides, plumbing_child):
-    """RL-VLM-F, 4 seeds over 4 CPU devices vs the same 4 seeds on one device. Its chunk
-    is the GT runs' chunk with a learned reward, so this run covers both; the reward
-    side (labels, fit, relabelling) is checked through the reward model's parameters."""
-    overrides = dict(tiny_overrides, seeds=4)
-    proc = plumbing_child(["-c", _CHILD, str(tmp_path), json.dumps(overrides)],
-                          cwd=tmp_path, xla_flags="--xla_force_host_platform_device_count=4")
-    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
-    res = json.loads(line[len("RESULT "):])
-    off, on = res["off"], res["auto"]
-    assert off["where"] == "1 x cpu" and on["where"] == "4 x cpu"
+def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides,
+                                                  plumbing_children_env):
+    """RL-VLM-F, 4 seeds: on one device, over 4 devices of one process, and over 2x2
+    devices of two processes. Its chunk is the GT runs' chunk with a learned reward, so
+    this run covers both; the reward side (labels, fit, relabelling) is checked through
+    the reward model's parameters."""
+    args = json.dumps(dict(tiny_overrides, seeds=4))
+    cluster = {"RLVLMF_DISTRIBUTED": "1", "JAX_NUM_PROCESSES": "2",
+               "JAX_COORDINATOR_ADDRESS": f"localhost:{_free_port()}"}
+
+    def child(code, out, **env):
+        return subprocess.Popen([sys.executable, "-c", code, str(tmp_path / out), args],
+                                env=plumbing_children_env(**env), cwd=tmp_path, text=True,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+    four = "--xla_force_host_platform_device_count=4"
+    two = "--xla_force_host_platform_device_count=2"
+    procs = [child(_ONE_PROCESS, "one", xla_flags=four)]
+    procs += [child(_TWO_PROCESSES, "two", xla_flags=two, **cluster, JAX_PROCESS_ID=str(i))
+              for i in (0, 1)]
+    one, first, second = _results(procs)
+    off, on, spread = one["off"], one["auto"], first["learned"]
+
+    assert (off["where"], on["where"], spread["where"]) == ("1 x cpu", "4 x cpu", "4 x cpu")
     assert off["seeds_on"] == off["where"] and on["seeds_on"] == on["where"]
-    assert on["eval"].keys() == off["eval"].keys()
-    for key in off["eval"]:
-        np.testing.assert_allclose(on["eval"][key], off["eval"][key], rtol=1e-4, atol=1e-4,
-                                   err_msg=key)
+    assert first == second  # every process reads the whole state
+    for other in (on, spread):
+        assert other["eval"].keys() == off["eval"].keys()
+        for key in off["eval"]:
+            np.testing.assert_allclose(other["eval"][key], off["eval"][key], rtol=1e-4,
+                                       atol=1e-4, err_msg=key)
+        for part in ("actor", "reward"):  # sums of |first leaf| per seed
+            np.testing.assert_allclose(other[part], off[part], rtol=1e-4, atol=1e-4,
+                                       err_msg=part)
+            assert all(math.isfinite(x) for x in other[part])
     # each program compiled once per mode: a program's output left on the sharding XLA
     # picked (a fresh critic, replicated) made the sharded run compile its chunk 3 times
     assert off["compiled"] == dict.fromkeys(off["compiled"], 1), off["compiled"]
     assert on["compiled"] == dict.fromkeys(on["compiled"], 2), on["compiled"]
-    for part in ("actor", "reward"):
-        np.testing.assert_allclose(on[part], off[part], rtol=1e-4, err_msg=part)
-        assert all(math.isfinite(x) for x in on[part])
+    assert spread["compiled"] == dict.fromkeys(spread["compiled"], 1), spread["compiled"]
+
+    # two processes: a GT run resumed from its checkpoint equals the uninterrupted one
+    (whole, resumed), (whole_eval, resumed_eval) = first["gt"], first["gt_eval"]
+    np.testing.assert_allclose(resumed, whole, rtol=1e-5)
+    np.testing.assert_allclose(resumed_eval, whole_eval, rtol=1e-5)
+    # process 0 alone wrote the run directories: each record once, as in one process
+    learned_steps = [r["step"] for r in _records(tmp_path / "two" / "learned")]
+    assert learned_steps == [r["step"] for r in _records(tmp_path / "one" / "off")]
+    gt_steps = [r["step"] for r in _records(tmp_path / "two" / "gt")]
+    assert gt_steps == sorted(set(gt_steps)) and gt_steps[-1] == 300, gt_steps
+    assert json.loads((tmp_path / "two/learned/summary.json").read_text())["seeds_on"] == \
+        "4 x cpu"
+    assert (tmp_path / "two" / "learned" / "reward_alignment.png").is_file()

@@ -30,6 +30,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from rlvlmf_jax import multihost
 from rlvlmf_jax import reward as rwd
 from rlvlmf_jax.oracle.base import Oracle
 from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram, check_schedule
@@ -128,10 +129,10 @@ class RLVLMF:
             k = jax.random.fold_in(jax.random.fold_in(boundary, _LEARN), i)
             state, learned = self.learn(state, pairs, k)
             state = keep_shardings(state, layout)
-            metrics.update(jax.device_get(learned))
+            metrics.update(multihost.to_host(learned))
         if metrics:
             k = jax.random.fold_in(boundary, _ALIGN)
-            reward, progress = jax.device_get(self.alignment(state, k))
+            reward, progress = multihost.to_host(self.alignment(state, k))
             metrics["reward/spearman_gt"] = np.array(
                 [rwd.spearman(r, p) for r, p in zip(reward, progress)])
         return state, metrics
@@ -146,7 +147,7 @@ class RLVLMF:
         pretraining = progress.env_steps < self.pretrain_end
         t0 = time.perf_counter()
         state, chunk_metrics = self.trainer.compiled_chunk(state)(state)
-        metrics.update(jax.device_get(chunk_metrics))
+        metrics.update(multihost.to_host(chunk_metrics))
         chunk_s = time.perf_counter() - t0
         progress.env_steps += self.train_config.chunk_steps
         boundary = jax.random.fold_in(key, progress.env_steps)
@@ -159,8 +160,9 @@ class RLVLMF:
         if progress.next_session <= progress.env_steps < total_steps:  # none at the very end
             progress.next_session += self.config.session_every
             q = self.queries(state, jax.random.fold_in(boundary, _QUERY))
-            pipeline.send(q.frames_0, q.frames_1, q.images_0, q.images_1,
-                          q.progress_0, q.progress_1)
+            shown = multihost.spread_gathered((q.images_0, q.images_1, q.progress_0,
+                                               q.progress_1))
+            pipeline.send(q.frames_0, q.frames_1, *shown)
         progress.labels_sent = pipeline.sent_per_seed
         metrics.update(pipeline.stats())
         metrics["time/chunk_s"] = chunk_s
@@ -168,7 +170,7 @@ class RLVLMF:
 
     def evaluate(self, state: TrainState, key: jax.Array, episodes: int,
                  initial_states: str = "random") -> dict[str, np.ndarray]:
-        return jax.device_get(
+        return multihost.to_host(
             self.trainer.evaluate_jit(state.seeds.sac, key, episodes, initial_states))
 
     # ------------------------------------------------------------------ all of it

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rlvlmf_jax import multihost
 from rlvlmf_jax import reward as rwd
 from rlvlmf_jax._compile import jit_fast_compile
 
@@ -30,7 +31,7 @@ _TRAJECTORY_TAG = 0xA11C
 
 def label_table(prefs: Any) -> dict[str, np.ndarray]:
     """Labels and GT progress of every stored pair, all seeds pooled (host arrays)."""
-    prefs = jax.device_get(prefs)
+    prefs = multihost.to_host(prefs)
     counts = np.atleast_1d(prefs.count)
     label = np.atleast_2d(prefs.label)
     p0, p1 = np.atleast_2d(prefs.progress_0), np.atleast_2d(prefs.progress_1)
@@ -151,23 +152,25 @@ def write_analysis(run_dir: Path, algo: Any, state: Any, key: jax.Array,
     table = label_table(state.seeds.reward_params.prefs)
     span = getattr(algo.task, "progress_range", None)
     acc = accuracy_by_gap(table, progress_range=span)
-    np.savez(run_dir / "labels.npz", **table, **{f"bin_{k}": v for k, v in acc.items()})
-    plot_label_accuracy(run_dir / "label_accuracy.png", acc,
-                        f"{title}: {table['label'].size} labels, all seeds")
 
     params = jax.tree.map(lambda x: x[0], state.seeds.reward_params)
     frames, policy = trajectory(algo.task, jax.random.fold_in(key, _TRAJECTORY_TAG))
     score = jit_fast_compile(
         lambda p, f: (algo.program.frame_reward(p, f), algo.program.progress(f)))
-    reward, progress = jax.device_get(score(params, frames))
+    reward, progress = multihost.to_host(score(params, frames))
     along = {"reward": np.asarray(reward), "progress": np.asarray(progress), "policy": policy}
     along["spearman"] = rwd.spearman(along["reward"], along["progress"])
-    reward, progress = jax.device_get(algo.alignment(state, key))
+    reward, progress = multihost.to_host(algo.alignment(state, key))
     scatter = {"reward": reward[0], "progress": progress[0],
                "spearman": rwd.spearman(reward[0], progress[0])}
-    np.savez(run_dir / "alignment.npz", **{f"trajectory_{k}": v for k, v in along.items()},
-             **{f"replay_{k}": v for k, v in scatter.items()})
-    plot_alignment(run_dir / "reward_alignment.png", along, scatter, title)
+    if multihost.is_primary():  # every process computes them; one writes them
+        np.savez(run_dir / "labels.npz", **table, **{f"bin_{k}": v for k, v in acc.items()})
+        plot_label_accuracy(run_dir / "label_accuracy.png", acc,
+                            f"{title}: {table['label'].size} labels, all seeds")
+        np.savez(run_dir / "alignment.npz",
+                 **{f"trajectory_{k}": v for k, v in along.items()},
+                 **{f"replay_{k}": v for k, v in scatter.items()})
+        plot_alignment(run_dir / "reward_alignment.png", along, scatter, title)
     decided = (table["label"] == 0) | (table["label"] == 1)
     truth = (table["progress_1"] > table["progress_0"]).astype(np.float32)
     return {"analysis/labels": float(table["label"].size),

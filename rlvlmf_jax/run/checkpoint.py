@@ -104,7 +104,7 @@ class Checkpointer:
         items = tuple(items)
         flat, treedef = jax.tree_util.tree_flatten_with_path(abstract)
         targets, paths = _split(abstract)
-        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         targets = {
             name: {
                 k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=device)

@@ -23,12 +23,13 @@ from typing import Any
 import jax
 import numpy as np
 
+from rlvlmf_jax import multihost
 from rlvlmf_jax.pebble.loop import RLVLMF, LoopProgress, progress_bar_for
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop as gt_loop
 from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
-from rlvlmf_jax.run.logger import MetricsLogger, summarize
+from rlvlmf_jax.run.logger import open_logger, summarize
 from rlvlmf_jax.run.teacher import check_teacher, make_teacher
 from rlvlmf_jax.sac.divergence import DivergenceWatch
 
@@ -62,6 +63,7 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     run_dir = Path(run_dir)
     if oracle is None:  # a bad teacher setting fails before the run directory exists
         check_teacher(config.oracle, config.pebble.feedback)
+        check_processes(config.oracle)
     algo = make_algo(config, task)
     gt_loop._prepare_dir(run_dir, config, resume, algo.trainer)
     ckpt = Checkpointer(run_dir / "checkpoints", keep=config.log.keep_checkpoints)
@@ -74,12 +76,13 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     else:
         state, progress = algo.init(key, config.seeds)
     state = sharding.shard_seeds(state, config.seeds)  # over every device; none on one
-    logger = MetricsLogger(run_dir, config.log.tensorboard,
-                           resume_step=progress.env_steps if resume else None)
+    logger = open_logger(run_dir, config.log.tensorboard,
+                         resume_step=progress.env_steps if resume else None)
     oracle = oracle if oracle is not None else make_teacher(config.oracle, algo.task, run_dir,
                                                             config.seed, config.pebble.feedback)
     pipeline = algo.pipeline(oracle, config.oracle.synchronous, progress)
-    bar = progress_bar_for(config.steps, config.log.progress, progress.env_steps,
+    bar = progress_bar_for(config.steps, config.log.progress and multihost.is_primary(),
+                           progress.env_steps,
                            f"{config.task} learned/{config.oracle.kind} x{config.seeds}")
     watch = DivergenceWatch(config.seeds)
     final_eval: dict[str, np.ndarray] = {}
@@ -123,13 +126,26 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
         ckpt.close()
         pipeline.close()
     wall_s = time.perf_counter() - t_start
-    if progress.env_steps >= config.steps:
+    if progress.env_steps >= config.steps and multihost.is_primary():
         gt_loop._write_summary(run_dir, final_eval, wall_s, first_chunk_s or 0.0,
                                progress.env_steps, {**pipeline.stats(), **analysis,
                                                     "seeds_on": sharding.describe(state),
                                                     **watch.summary()})
     return gt_loop.RunResult(run_dir, state, final_eval, wall_s, first_chunk_s or 0.0,
                              progress.env_steps)
+
+
+def check_processes(teacher) -> None:
+    """A run over several processes labels its pairs in every process, so each must
+    give the same labels at the same boundary: a scripted teacher, synchronously."""
+    if jax.process_count() == 1:
+        return
+    if teacher.kind not in ("gt", "simulated-vlm") or not teacher.synchronous:
+        raise cfg.ConfigError(
+            f"a run over {jax.process_count()} processes labels in each of them: it needs "
+            "a scripted teacher (oracle.kind gt or simulated-vlm) with "
+            f"oracle.synchronous=true, not oracle.kind={teacher.kind} with "
+            f"oracle.synchronous={str(teacher.synchronous).lower()}")
 
 
 def _split(metrics: dict[str, Any]) -> tuple[dict[str, Any], dict[str, float]]:

@@ -108,3 +108,25 @@ def read(path: Path) -> list[dict[str, Any]]:
         except json.JSONDecodeError:
             continue
     return out
+
+
+class NullLogger:
+    """A :class:`MetricsLogger` that writes nothing: the other processes of a run."""
+
+    def log(self, step: int, metrics: dict[str, Any], scalars: dict[str, float] | None = None):
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def open_logger(run_dir: Path, tensorboard: bool = True,
+                resume_step: int | None = None) -> MetricsLogger | NullLogger:
+    """The run's logger in the process that writes its files, a :class:`NullLogger`
+    in the others (:func:`rlvlmf_jax.multihost.is_primary`)."""
+    from rlvlmf_jax.multihost import is_primary
+
+    if not is_primary():
+        return NullLogger()
+    return MetricsLogger(run_dir, tensorboard, resume_step)
+

@@ -28,10 +28,11 @@ from typing import Any
 import jax
 import numpy as np
 
+from rlvlmf_jax import multihost
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
-from rlvlmf_jax.run.logger import MetricsLogger, summarize
+from rlvlmf_jax.run.logger import open_logger, summarize
 from rlvlmf_jax.sac.divergence import DivergenceWatch
 from rlvlmf_jax.sac.rollout import REWARD_SOURCES
 from rlvlmf_jax.sac.training import Trainer, TrainState
@@ -115,8 +116,11 @@ def _prepare_dir(run_dir: Path, config: cfg.RunConfig, resume: bool, trainer: Tr
             )
     elif path.exists():
         raise cfg.ConfigError(f"{run_dir} already holds a run; pass --resume to continue it")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    cfg.save(config, path, _about(trainer))
+    multihost.barrier("rlvlmf: run directory checked")  # before process 0 writes to it
+    if multihost.is_primary():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        cfg.save(config, path, _about(trainer))
+    multihost.barrier("rlvlmf: run directory made")
 
 
 def train(
@@ -147,7 +151,7 @@ def train(
         state = trainer.init(jax.random.PRNGKey(config.seed), config.seeds)
     state = sharding.shard_seeds(state, config.seeds)  # over every device; none on one
     env_steps = int(state.env_steps)
-    logger = MetricsLogger(run_dir, config.log.tensorboard, resume_step=env_steps if resume else None)
+    logger = open_logger(run_dir, config.log.tensorboard, resume_step=env_steps if resume else None)
 
     t0 = time.perf_counter()
     chunk = trainer.compiled_chunk(state)
@@ -163,7 +167,7 @@ def train(
         while env_steps < config.steps and (max_chunks is None or chunks_done < max_chunks):
             t0 = time.perf_counter()
             state, metrics = chunk(state)
-            metrics = jax.device_get(metrics)
+            metrics = multihost.to_host(metrics)
             dt = time.perf_counter() - t0
             before, env_steps = env_steps, env_steps + config.train.chunk_steps
             chunks_done += 1
@@ -173,7 +177,7 @@ def train(
                 t0 = time.perf_counter()
                 ev = evaluate(state.seeds.sac, eval_key(config, env_steps), config.eval.episodes,
                               config.eval.initial_states)
-                metrics.update(jax.device_get(ev))
+                metrics.update(multihost.to_host(ev))
                 scalars["time/eval_s"] = time.perf_counter() - t0
                 final_eval = {k: v for k, v in metrics.items() if k.startswith("eval/")}
             logger.log(env_steps, metrics, scalars)
@@ -186,7 +190,7 @@ def train(
         logger.close()
         ckpt.close()
     wall_s = time.perf_counter() - t_start
-    if env_steps >= config.steps:
+    if env_steps >= config.steps and multihost.is_primary():
         _write_summary(run_dir, final_eval, wall_s, compile_s, env_steps,
                        {"seeds_on": sharding.describe(state), **watch.summary()})
     return RunResult(run_dir, state, final_eval, wall_s, compile_s, env_steps)
@@ -205,7 +209,7 @@ def _timings(config: cfg.RunConfig, metrics: dict, dt: float) -> dict[str, float
 def _progress(config: cfg.RunConfig, initial: int):
     from rlvlmf_jax.pebble.loop import progress_bar_for
 
-    return progress_bar_for(config.steps, config.log.progress, initial,
+    return progress_bar_for(config.steps, config.log.progress and multihost.is_primary(), initial,
                             f"{config.task} {config.reward} x{config.seeds}")
 
 

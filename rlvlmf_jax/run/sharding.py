@@ -16,9 +16,13 @@ keeps everything on the default device (tests compare both).
 
 Several hosts: set ``RLVLMF_DISTRIBUTED=1`` (or pass ``--distributed``) and
 :func:`maybe_initialize_distributed` calls ``jax.distributed.initialize()`` before
-the first computation, which reads the cluster from the environment (SLURM, Open MPI,
-or ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``); the mesh
-then spans every process's devices. Multi-host runs are untested here (no cluster).
+the first computation; JAX finds the cluster itself under SLURM or Open MPI, and
+elsewhere we pass it ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES`` and
+``JAX_PROCESS_ID``. The mesh then spans every process's devices, and every process
+runs the same host loop over the same global state (JAX's multi-controller model):
+:mod:`rlvlmf_jax.multihost` gathers what the loop reads, and only process 0 writes the
+run directory's files; checkpoints are written by all, each its own shards.
+tests/test_sweep_sharding.py runs two processes on one machine.
 """
 
 from __future__ import annotations
@@ -45,8 +49,29 @@ def maybe_initialize_distributed(enabled: bool | None = None) -> bool:
     if not enabled:
         return False
     if not jax.distributed.is_initialized():
-        jax.distributed.initialize()
+        _cpu_collectives()
+        jax.distributed.initialize(**_cluster_from_env())
     return True
+
+
+def _cluster_from_env() -> dict[str, int]:
+    """``num_processes`` / ``process_id`` from ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``
+    (JAX itself reads only the coordinator's address from the environment)."""
+    out = {}
+    for arg, var in (("num_processes", "JAX_NUM_PROCESSES"), ("process_id", "JAX_PROCESS_ID")):
+        if os.environ.get(var):
+            try:
+                out[arg] = int(os.environ[var])
+            except ValueError:
+                raise UsageError(f"{var} must be an integer, got {os.environ[var]!r}") from None
+    return out
+
+
+def _cpu_collectives() -> None:
+    """CPU processes talk through gloo (JAX's CPU default has no cross-process
+    collectives); a user's own choice stands."""
+    if jax.config.jax_cpu_collectives_implementation in (None, "", "none"):
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
 
 
 def mode() -> str:
@@ -64,6 +89,9 @@ def seed_devices(seeds: int, devices: list | None = None, log=None) -> list:
         return []
     if seeds % len(devices) == 0:
         return devices
+    if jax.process_count() > 1:  # a part of the mesh would leave other hosts idle
+        raise UsageError(f"{seeds} seeds do not divide over the {len(devices)} devices of "
+                         f"{jax.process_count()} processes (use a multiple of {len(devices)})")
     if how == "strict":
         raise UsageError(f"{seeds} seeds do not divide over {len(devices)} devices "
                          f"(use a multiple of {len(devices)}, or unset {ENV_MODE}=strict)")
@@ -94,6 +122,8 @@ def shard_seeds(state: Any, seeds: int, devices: list | None = None, log=None) -
     chosen = seed_devices(seeds, devices, log)
     if not chosen:
         return state
+    if jax.process_count() > 1:  # a restored state sits on this process's device: JAX
+        state = jax.device_get(state)  # spreads host values (the same on every process)
     return jax.device_put(state, state_shardings(state, seed_mesh(chosen)))
 
 

@@ -44,6 +44,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from rlvlmf_jax import multihost
 from rlvlmf_jax.errors import TrainingDiverged, note
 from rlvlmf_jax.run import config as cfg
 
@@ -240,7 +241,8 @@ def run(sweep: Sweep, out: Path | str, *, log=None) -> list[dict[str, Any]]:
     about = {"title": sweep.title, "source": sweep.source, "tasks": sweep.tasks,
              "methods": sweep.methods, "seeds": sweep.seeds, "metrics": sweep.metrics,
              "usd_per_call": sweep.usd_per_call, "runs": records}
-    (out / "sweep.json").write_text(json.dumps(about, indent=2) + "\n")
+    if multihost.is_primary():  # the other processes of a run over several write nothing
+        (out / "sweep.json").write_text(json.dumps(about, indent=2) + "\n")
     return records
 
 

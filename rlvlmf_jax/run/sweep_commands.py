@@ -52,6 +52,7 @@ def register(subparsers) -> None:
 
 
 def _sweep(args) -> int:
+    from rlvlmf_jax import multihost
     from rlvlmf_jax.run import sharding, sweep, sweep_report
 
     sharding.maybe_initialize_distributed(args.distributed or None)
@@ -76,6 +77,8 @@ def _sweep(args) -> int:
             raise UsageError(str(err)) from None
     elif not (out / "sweep.json").is_file():
         raise UsageError(f"{out} holds no sweep (no sweep.json); run without --report-only")
+    if not multihost.is_primary():  # process 0 of a run over several writes the report
+        return 0
     sweep_report.write_report(out)
     print(f"sweep: {out / 'index.md'}", file=sys.stderr)
     return 0

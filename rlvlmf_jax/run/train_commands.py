@@ -86,6 +86,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", metavar="RUN_DIR", help="run directory (default runs/TASK-...)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
     p.add_argument("--list-config", action="store_true", help="print every config key")
+    p.add_argument("--distributed", action="store_true",
+                   help="one run over several processes: call jax.distributed.initialize() "
+                   "first (also RLVLMF_DISTRIBUTED=1); needs --out or --resume")
     p.set_defaults(func=_train)
 
     e = _add_parser(
@@ -150,7 +153,13 @@ def _train(args) -> int:
     if args.list_config:
         print("\n".join(cfg.describe()))
         return 0
+    from rlvlmf_jax.run import sharding
+
+    distributed = sharding.maybe_initialize_distributed(args.distributed or None)
     try:
+        if distributed and not (args.out or args.resume):
+            raise cfg.ConfigError("--distributed: pass --out RUN_DIR, a directory every "
+                                  "process sees (the default name has the time in it)")
         task, words = _split_words(args)
         if args.resume:
             run_dir = Path(args.resume)
@@ -168,11 +177,11 @@ def _train(args) -> int:
     except cfg.ConfigError as err:
         raise UsageError(str(err)) from None
 
-    from rlvlmf_jax.run import loop
-
+    from rlvlmf_jax import multihost
     from rlvlmf_jax.errors import TrainingDiverged
     from rlvlmf_jax.oracle.config import OracleConfigError
     from rlvlmf_jax.oracle.transport import FatalOracleError
+    from rlvlmf_jax.run import loop
     from rlvlmf_jax.run.checkpoint import CheckpointError
 
     enable_compile_cache()
@@ -182,6 +191,8 @@ def _train(args) -> int:
             CheckpointError) as err:
         where = f" (run directory: {run_dir})" if run_dir.exists() else ""
         raise UsageError(f"{err}{where}") from None
+    if not multihost.is_primary():
+        return 0  # process 0 of a run over several prints its results
     print(f"run directory: {run_dir}")
     first = "first chunk" if config.reward == "learned" else "compile"
     print(

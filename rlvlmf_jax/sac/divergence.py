@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlvlmf_jax.errors import TrainingDiverged, note
+from rlvlmf_jax.multihost import to_host
 
 
 def finite_per_seed(sac: Any) -> jax.Array:
@@ -45,7 +46,7 @@ class DivergenceWatch:
 
     def check(self, sac: Any, env_steps: int) -> None:
         """Call after each chunk with ``state.seeds.sac``; raises when no seed is left."""
-        finite = np.asarray(jax.device_get(finite_per_seed(sac)))
+        finite = np.asarray(to_host(finite_per_seed(sac)))
         for seed in np.flatnonzero(~finite).tolist():
             if seed not in self.at_step:
                 self.at_step[seed] = env_steps
