@@ -82,7 +82,8 @@ class Scene:
             # mjx.ray skips geom types it has no routine for (hfield): relabelling every
             # non-mesh geom as one leaves mjx.ray the meshes only. Relies on mjx.ray's
             # per-type dispatch (mujoco.mjx._src.ray._RAY_FUNC); covered by the tests.
-            mx = geo.guard_materials(mjx.put_model(mj_model, device=jax.local_devices()[0]))
+            mx = mjx.put_model(mj_model, device=jax.local_devices()[0])  # this process's own
+            mx = geo.guard_materials(mx)
             gtype = np.where(meshes, geo.MESH, int(mujoco.mjtGeom.mjGEOM_HFIELD))
             self.mesh_model = mx.replace(geom_type=gtype.astype(mx.geom_type.dtype))
 

@@ -129,4 +129,3 @@ def open_logger(run_dir: Path, tensorboard: bool = True,
     if not is_primary():
         return NullLogger()
     return MetricsLogger(run_dir, tensorboard, resume_step)
-

@@ -100,6 +100,7 @@ def _about(trainer: Trainer) -> dict[str, Any]:
         "task": describe() if describe else {},
         "device": jax.devices()[0].device_kind,
         "devices": jax.device_count(),
+        "processes": jax.process_count(),
         "jax": jax.__version__,
         "argv": sys.argv,
     }

@@ -41,12 +41,18 @@ ENV_MODE = "RLVLMF_SHARDING"  # auto (default) | strict | off
 ENV_DISTRIBUTED = "RLVLMF_DISTRIBUTED"
 
 
-def maybe_initialize_distributed(enabled: bool | None = None) -> bool:
-    """``jax.distributed.initialize()`` when asked (argument or ``RLVLMF_DISTRIBUTED``);
-    returns whether it ran. Must come before anything touches a device."""
+def distributed_requested(enabled: bool | None = None) -> bool:
+    """Whether a run over several processes is asked for: ``enabled``, or when that is
+    None, ``RLVLMF_DISTRIBUTED``."""
     if enabled is None:
-        enabled = os.environ.get(ENV_DISTRIBUTED, "").lower() in ("1", "true", "yes", "on")
-    if not enabled:
+        return os.environ.get(ENV_DISTRIBUTED, "").lower() in ("1", "true", "yes", "on")
+    return enabled
+
+
+def maybe_initialize_distributed(enabled: bool | None = None) -> bool:
+    """``jax.distributed.initialize()`` when asked (:func:`distributed_requested`);
+    returns whether it ran. Must come before anything touches a device."""
+    if not distributed_requested(enabled):
         return False
     if not jax.distributed.is_initialized():
         _cpu_collectives()

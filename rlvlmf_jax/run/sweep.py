@@ -216,9 +216,10 @@ def run(sweep: Sweep, out: Path | str, *, log=None) -> list[dict[str, Any]]:
         run_dir = out / "runs" / spec.task / spec.method
         record: dict[str, Any] = {"task": spec.task, "method": spec.method,
                                   "run_dir": str(run_dir.relative_to(out))}
-        if spec.config is None:
-            log(f"[{i}/{len(sweep.runs)}] {spec.name}: {spec.note}")
-            records.append({**record, "status": "skipped", "note": spec.note})
+        skip = spec.note if spec.config is None else _cannot_run_here(spec.config)
+        if skip:
+            log(f"[{i}/{len(sweep.runs)}] {spec.name}: {skip}")
+            records.append({**record, "status": "skipped", "note": skip})
             continue
         if (run_dir / "summary.json").is_file():
             _same_config(run_dir, spec.config)
@@ -244,6 +245,20 @@ def run(sweep: Sweep, out: Path | str, *, log=None) -> list[dict[str, Any]]:
     if multihost.is_primary():  # the other processes of a run over several write nothing
         (out / "sweep.json").write_text(json.dumps(about, indent=2) + "\n")
     return records
+
+
+def _cannot_run_here(config: cfg.RunConfig) -> str:
+    """Why this process group cannot train ``config`` ("" if it can): over several
+    processes, a learned run needs a synchronous scripted teacher."""
+    if config.reward != "learned":
+        return ""
+    from rlvlmf_jax.run.learned import check_processes
+
+    try:
+        check_processes(config.oracle)
+    except cfg.ConfigError as err:
+        return f"skipped: {err}"
+    return ""
 
 
 def _same_config(run_dir: Path, config: cfg.RunConfig) -> None:

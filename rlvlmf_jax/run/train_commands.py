@@ -155,11 +155,12 @@ def _train(args) -> int:
         return 0
     from rlvlmf_jax.run import sharding
 
-    distributed = sharding.maybe_initialize_distributed(args.distributed or None)
     try:
+        distributed = sharding.distributed_requested(args.distributed or None)
         if distributed and not (args.out or args.resume):
             raise cfg.ConfigError("--distributed: pass --out RUN_DIR, a directory every "
                                   "process sees (the default name has the time in it)")
+        sharding.maybe_initialize_distributed(distributed)
         task, words = _split_words(args)
         if args.resume:
             run_dir = Path(args.resume)
