@@ -84,3 +84,17 @@ def test_helpers_alone_are_what_they_replace():
     assert multihost.spread_gathered(tree) is tree  # the labelling thread copies later
     assert multihost.is_primary()
     multihost.barrier("alone")  # returns at once
+
+
+
+def test_seeds_that_do_not_divide_stop_before_the_run_directory(tmp_path, two_processes,
+                                                                 monkeypatch):
+    from rlvlmf_jax.run.loop import train
+
+    original = sharding.seed_devices  # as if each of the 2 processes had 1 device
+    monkeypatch.setattr(sharding, "seed_devices",
+                        lambda seeds, devices=None, log=None: original(seeds, ["d0", "d1"], log))
+    config = cfg.resolve("cartpole", "gt", None, {"seeds": 3, "steps": 1000})
+    with pytest.raises(sharding.UsageError, match="3 seeds do not divide over the 2 devices"):
+        train(config, tmp_path / "run")
+    assert not (tmp_path / "run").exists()

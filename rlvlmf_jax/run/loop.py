@@ -107,6 +107,7 @@ def _about(trainer: Trainer) -> dict[str, Any]:
 
 
 def _prepare_dir(run_dir: Path, config: cfg.RunConfig, resume: bool, trainer: Trainer):
+    sharding.check_seeds(config.seeds)
     path = run_dir / "config.json"
     if resume:
         saved = cfg.load(path)

@@ -107,6 +107,12 @@ def seed_devices(seeds: int, devices: list | None = None, log=None) -> list:
     return devices[:used] if used > 1 else []
 
 
+def check_seeds(seeds: int) -> None:
+    """The one-line error :func:`seed_devices` would raise later, raised now (before a
+    run directory is made); the fallback's note is left to that later call."""
+    seed_devices(seeds, log=lambda _: None)
+
+
 def seed_mesh(devices: list) -> Mesh:
     return Mesh(np.asarray(devices), (AXIS,))
 
