@@ -2,8 +2,8 @@
 over two. Three child processes at once (XLA's device count is fixed when JAX
 starts): one with 4 CPU devices that runs the seeds unsharded and then sharded over
 its 4 devices; and the two processes of one run over ``jax.distributed`` with 2
-devices each (rlvlmf_jax.multihost), which also stops a GT run at a checkpoint and
-resumes it. A file of its own so that pytest-xdist can run it beside the tiny sweep
+devices each (rlvlmf_jax.multihost), which stop that run at a checkpoint and resume
+it. A file of its own so that pytest-xdist can run it beside the tiny sweep
 of tests/test_sweep.py."""
 
 import json
@@ -28,9 +28,9 @@ out_dir, overrides = sys.argv[1], json.loads(sys.argv[2])
 def per_seed_sums(tree):
     return [float(abs(x).sum()) for x in multihost.to_host(jax.tree.leaves(tree))[0]]
 
-def learned_run(run_dir):
+def learned_run(run_dir, resume=False):
     config = cfg.resolve("cartpole", "learned", None, overrides)
-    result = train(config, run_dir)
+    result = train(config, run_dir, resume=resume)
     algo = make_algo(config)  # the run's own (cached): every run here shares it
     return {
         "where": sharding.describe(result.state),
@@ -57,15 +57,10 @@ from rlvlmf_jax.run import sharding
 sharding.maybe_initialize_distributed()  # RLVLMF_DISTRIBUTED=1
 """ + _SHARED + """
 assert (jax.process_count(), jax.local_device_count()) == (2, 2), jax.devices()
-gt = cfg.resolve("cartpole", "gt", None, dict(overrides, steps=300))
-whole = train(gt, f"{out_dir}/gt")
-part = cfg.apply(gt, {"steps": 200, "log.checkpoint_every": 100})
-train(part, f"{out_dir}/gt-resumed")
-resumed = train(cfg.apply(part, {"steps": 300}), f"{out_dir}/gt-resumed", resume=True)
-out = {"learned": learned_run(f"{out_dir}/learned"),
-       "gt": [per_seed_sums(r.state.seeds.sac.actor_params) for r in (whole, resumed)],
-       "gt_eval": [r.final_eval["eval/return"].tolist() for r in (whole, resumed)]}
-print(f"RESULT " + json.dumps(out))
+config = cfg.resolve("cartpole", "learned", None, overrides)
+stopped = train(config, f"{out_dir}/learned", max_chunks=2)  # its checkpoint: step 200
+assert stopped.env_steps == 200, stopped.env_steps
+print("RESULT " + json.dumps(learned_run(f"{out_dir}/learned", resume=True)))
 """
 
 
@@ -101,7 +96,10 @@ def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides,
     devices of two processes. Its chunk is the GT runs' chunk with a learned reward, so
     this run covers both; the reward side (labels, fit, relabelling) is checked through
     the reward model's parameters."""
-    args = json.dumps(dict(tiny_overrides, seeds=4))
+    # checkpoints at 200 and 400 steps: the two processes' run stops at the first. The
+    # GT teacher has no noise: a scripted teacher's random stream is not checkpointed
+    args = json.dumps(dict(tiny_overrides, seeds=4,
+                           **{"log.checkpoint_every": 200, "oracle.kind": "gt"}))
     cluster = {"RLVLMF_DISTRIBUTED": "1", "JAX_NUM_PROCESSES": "2",
                "JAX_COORDINATOR_ADDRESS": f"localhost:{_free_port()}"}
 
@@ -116,12 +114,12 @@ def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides,
     procs += [child(_TWO_PROCESSES, "two", xla_flags=two, **cluster, JAX_PROCESS_ID=str(i))
               for i in (0, 1)]
     one, first, second = _results(procs)
-    off, on, spread = one["off"], one["auto"], first["learned"]
+    off, on, spread = one["off"], one["auto"], first
 
     assert (off["where"], on["where"], spread["where"]) == ("1 x cpu", "4 x cpu", "4 x cpu")
     assert off["seeds_on"] == off["where"] and on["seeds_on"] == on["where"]
     assert first == second  # every process reads the whole state
-    for other in (on, spread):
+    for other in (on, spread):  # spread: stopped at its checkpoint and resumed
         assert other["eval"].keys() == off["eval"].keys()
         for key in off["eval"]:
             np.testing.assert_allclose(other["eval"][key], off["eval"][key], rtol=1e-4,
@@ -136,15 +134,9 @@ def test_sharded_seeds_give_the_unsharded_results(tmp_path, tiny_overrides,
     assert on["compiled"] == dict.fromkeys(on["compiled"], 2), on["compiled"]
     assert spread["compiled"] == dict.fromkeys(spread["compiled"], 1), spread["compiled"]
 
-    # two processes: a GT run resumed from its checkpoint equals the uninterrupted one
-    (whole, resumed), (whole_eval, resumed_eval) = first["gt"], first["gt_eval"]
-    np.testing.assert_allclose(resumed, whole, rtol=1e-5)
-    np.testing.assert_allclose(resumed_eval, whole_eval, rtol=1e-5)
-    # process 0 alone wrote the run directories: each record once, as in one process
-    learned_steps = [r["step"] for r in _records(tmp_path / "two" / "learned")]
-    assert learned_steps == [r["step"] for r in _records(tmp_path / "one" / "off")]
-    gt_steps = [r["step"] for r in _records(tmp_path / "two" / "gt")]
-    assert gt_steps == sorted(set(gt_steps)) and gt_steps[-1] == 300, gt_steps
+    # process 0 alone wrote the run directory: each record once, as in one process
+    steps = [r["step"] for r in _records(tmp_path / "two" / "learned")]
+    assert steps == [r["step"] for r in _records(tmp_path / "one" / "off")], steps
     assert json.loads((tmp_path / "two/learned/summary.json").read_text())["seeds_on"] == \
         "4 x cpu"
     assert (tmp_path / "two" / "learned" / "reward_alignment.png").is_file()
