@@ -5,8 +5,16 @@ import sys
 
 
 def note(message: str) -> None:
-    """One line on stderr: the default ``log`` of the run loops, sweeps and restores."""
-    print(message, file=sys.stderr)
+    """One line on stderr: the default ``log`` of the run loops, sweeps and restores.
+    In a run over several processes every process has the same to say; process 0 says it."""
+    if not _another_process():
+        print(message, file=sys.stderr)
+
+
+def _another_process() -> bool:
+    """Whether this is process 1, 2, ... of a ``jax.distributed`` run (never imports jax)."""
+    jax = sys.modules.get("jax")
+    return jax is not None and jax.distributed.is_initialized() and jax.process_index() != 0
 
 
 class UsageError(Exception):

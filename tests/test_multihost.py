@@ -98,3 +98,15 @@ def test_seeds_that_do_not_divide_stop_before_the_run_directory(tmp_path, two_pr
     with pytest.raises(sharding.UsageError, match="3 seeds do not divide over the 2 devices"):
         train(config, tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+def test_only_process_0_says_its_notes(capsys, monkeypatch):
+    from rlvlmf_jax.errors import note
+
+    note("from the only process")
+    monkeypatch.setattr(jax.distributed, "is_initialized", lambda: True)
+    monkeypatch.setattr(jax, "process_index", lambda: 1)
+    note("from process 1")
+    monkeypatch.setattr(jax, "process_index", lambda: 0)
+    note("from process 0")
+    assert capsys.readouterr().err == "from the only process\nfrom process 0\n"
