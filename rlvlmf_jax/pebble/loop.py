@@ -206,7 +206,9 @@ class RLVLMF:
 
 
 def progress_bar_for(total: int, enabled: bool, initial: int = 0, desc: str = "rl-vlm-f"):
+    """A run's progress bar; shown by process 0 alone in a run over several."""
     from tqdm.auto import tqdm
 
     return tqdm(total=total, initial=initial, unit="step", unit_scale=True,
-                disable=not enabled, dynamic_ncols=True, desc=desc)
+                disable=not (enabled and multihost.is_primary()), dynamic_ncols=True,
+                desc=desc)

@@ -23,7 +23,6 @@ from typing import Any
 import jax
 import numpy as np
 
-from rlvlmf_jax import multihost
 from rlvlmf_jax.pebble.loop import RLVLMF, LoopProgress, progress_bar_for
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop as gt_loop
@@ -81,8 +80,7 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     oracle = oracle if oracle is not None else make_teacher(config.oracle, algo.task, run_dir,
                                                             config.seed, config.pebble.feedback)
     pipeline = algo.pipeline(oracle, config.oracle.synchronous, progress)
-    bar = progress_bar_for(config.steps, config.log.progress and multihost.is_primary(),
-                           progress.env_steps,
+    bar = progress_bar_for(config.steps, config.log.progress, progress.env_steps,
                            f"{config.task} learned/{config.oracle.kind} x{config.seeds}")
     watch = DivergenceWatch(config.seeds)
     final_eval: dict[str, np.ndarray] = {}
@@ -126,7 +124,7 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
         ckpt.close()
         pipeline.close()
     wall_s = time.perf_counter() - t_start
-    if progress.env_steps >= config.steps and multihost.is_primary():
+    if progress.env_steps >= config.steps:
         gt_loop._write_summary(run_dir, final_eval, wall_s, first_chunk_s or 0.0,
                                progress.env_steps, {**pipeline.stats(), **analysis,
                                                     "seeds_on": sharding.describe(state),
@@ -135,17 +133,23 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
                              progress.env_steps)
 
 
-def check_processes(teacher) -> None:
-    """A run over several processes labels its pairs in every process, so each must
-    give the same labels at the same boundary: a scripted teacher, synchronously."""
-    if jax.process_count() == 1:
-        return
-    if teacher.kind not in ("gt", "simulated-vlm") or not teacher.synchronous:
-        raise cfg.ConfigError(
-            f"a run over {jax.process_count()} processes labels in each of them: it needs "
+def processes_problem(teacher) -> str:
+    """Why ``teacher`` cannot label this run ("" if it can). A run over several
+    processes labels its pairs in every process, so each must give the same labels at
+    the same boundary: a scripted teacher, synchronously."""
+    if jax.process_count() == 1 or (teacher.kind in ("gt", "simulated-vlm")
+                                    and teacher.synchronous):
+        return ""
+    return (f"a run over {jax.process_count()} processes labels in each of them: it needs "
             "a scripted teacher (oracle.kind gt or simulated-vlm) with "
             f"oracle.synchronous=true, not oracle.kind={teacher.kind} with "
             f"oracle.synchronous={str(teacher.synchronous).lower()}")
+
+
+def check_processes(teacher) -> None:
+    """:func:`processes_problem` as a one-line ``ConfigError``."""
+    if problem := processes_problem(teacher):
+        raise cfg.ConfigError(problem)
 
 
 def _split(metrics: dict[str, Any]) -> tuple[dict[str, Any], dict[str, float]]:

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from rlvlmf_jax.multihost import is_primary
+
 
 def summarize(values: Any) -> tuple[float, float, list[float]]:
     """``(mean, standard error, per-seed list)`` of one metric's per-seed values."""
@@ -124,8 +126,6 @@ def open_logger(run_dir: Path, tensorboard: bool = True,
                 resume_step: int | None = None) -> MetricsLogger | NullLogger:
     """The run's logger in the process that writes its files, a :class:`NullLogger`
     in the others (:func:`rlvlmf_jax.multihost.is_primary`)."""
-    from rlvlmf_jax.multihost import is_primary
-
     if not is_primary():
         return NullLogger()
     return MetricsLogger(run_dir, tensorboard, resume_step)

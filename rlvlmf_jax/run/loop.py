@@ -192,7 +192,7 @@ def train(
         logger.close()
         ckpt.close()
     wall_s = time.perf_counter() - t_start
-    if env_steps >= config.steps and multihost.is_primary():
+    if env_steps >= config.steps:
         _write_summary(run_dir, final_eval, wall_s, compile_s, env_steps,
                        {"seeds_on": sharding.describe(state), **watch.summary()})
     return RunResult(run_dir, state, final_eval, wall_s, compile_s, env_steps)
@@ -211,7 +211,7 @@ def _timings(config: cfg.RunConfig, metrics: dict, dt: float) -> dict[str, float
 def _progress(config: cfg.RunConfig, initial: int):
     from rlvlmf_jax.pebble.loop import progress_bar_for
 
-    return progress_bar_for(config.steps, config.log.progress and multihost.is_primary(), initial,
+    return progress_bar_for(config.steps, config.log.progress, initial,
                             f"{config.task} {config.reward} x{config.seeds}")
 
 
@@ -227,6 +227,8 @@ def _advance(bar, steps: int, metrics: dict, scalars: dict) -> None:
 
 def _write_summary(run_dir: Path, final_eval: dict, wall_s: float, compile_s: float, steps: int,
                    extra: dict[str, float] | None = None):
+    if not multihost.is_primary():  # process 0 writes the run's files
+        return
     out: dict[str, Any] = {"env_steps": steps, "wall_s": wall_s, "compile_s": compile_s,
                            **(extra or {})}
     for key, values in final_eval.items():

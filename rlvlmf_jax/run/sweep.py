@@ -252,13 +252,10 @@ def _cannot_run_here(config: cfg.RunConfig) -> str:
     processes, a learned run needs a synchronous scripted teacher."""
     if config.reward != "learned":
         return ""
-    from rlvlmf_jax.run.learned import check_processes
+    from rlvlmf_jax.run.learned import processes_problem
 
-    try:
-        check_processes(config.oracle)
-    except cfg.ConfigError as err:
-        return f"skipped: {err}"
-    return ""
+    problem = processes_problem(config.oracle)
+    return f"skipped: {problem}" if problem else ""
 
 
 def _same_config(run_dir: Path, config: cfg.RunConfig) -> None:
