@@ -17,9 +17,10 @@ Two bodies, both ending in ``Dense(1)`` and ``tanh`` as the authors' code does:
 Both accept any leading batch shape (``[..., h, w, 3]`` -> ``[...]``). uint8 input is
 scaled to ``[0, 1]``; floating input is taken to be in ``[0, 1]`` already.
 
-Convolutions are :class:`Conv2D`: the native XLA convolution on GPU, strided slices +
-one matmul on CPU (same numbers and params; XLA:CPU's convolution gradients are ~30x
-slower inside loops, see :func:`default_conv_impl`).
+Convolutions are :class:`Conv2D`: the native XLA convolution or strided slices + one
+matmul (same numbers and params). The CNN uses the latter everywhere (on an H200 its
+ensemble update is 4x faster so); the ResNet picks by backend (:func:`default_conv_impl`:
+XLA:CPU's convolution gradients are ~30x slower inside loops).
 
 Ensembles: :func:`init_ensemble` vmaps ``init`` over one key per member, and
 :func:`apply_ensemble` maps ``apply`` over the stacked params, giving ``[M, ...]``
@@ -161,7 +162,7 @@ class RewardCNN(nn.Module):
     channels: Sequence[int] = (16, 32, 64, 128)
     kernels: Sequence[int] = (5, 3, 3, 3)
     strides: Sequence[int] = (3, 2, 2, 2)
-    conv_impl: str = "auto"  # see Conv2D
+    conv_impl: str = "im2col"  # see Conv2D; also on GPU: 4x faster updates at 48 px (H200)
     dtype: Any = jnp.float32  # compute dtype (params stay float32)
 
     @nn.compact
