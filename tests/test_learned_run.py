@@ -60,7 +60,7 @@ def test_rlvlmf_cartpole_from_the_cli_balances_the_pole(tmp_path, capsys):
     assert main(["eval", str(run), "--no-gif"]) == 0
 
 
-def _toy(tmp_path_factory, name, **log):
+def _toy(tmp_path_factory, name, **extra):
     """The toy schedule of the RLVLMF.run test below (the same compiled programs, so the
     persistent compilation cache serves both)."""
     overrides = {
@@ -74,7 +74,7 @@ def _toy(tmp_path_factory, name, **log):
         "pebble.oracle_image_size": 16, "pebble.reference_size": 256,
         "pebble.relabel_chunk": 500, "pebble.reward_epochs": 30, "pebble.reward_lr": 1e-3,
         "eval.episodes": 2, "eval.every": 0, "log.progress": False,
-        "log.tensorboard": False, "log.checkpoint_every": 400, **log,
+        "log.tensorboard": False, "log.checkpoint_every": 400, **extra,
     }
     config = cfg.resolve("cartpole", "learned", None, overrides)
     return config, tmp_path_factory.mktemp(name)
@@ -84,8 +84,9 @@ def _toy(tmp_path_factory, name, **log):
 def test_learned_run_resumes_exactly(tmp_path_factory):
     """Stopped after 3 chunks (checkpoint at 400 steps, labels of the 400-step session
     learned before it) and resumed: the same parameters, reward model and labels as
-    the run that was never stopped."""
-    config, whole_dir = _toy(tmp_path_factory, "whole")
+    the run that was never stopped. The teacher flips 30% of its labels, so the resumed
+    run's second session matches only if the teacher's random stream was restored."""
+    config, whole_dir = _toy(tmp_path_factory, "whole", **{"oracle.epsilon": 0.3})
     whole = train_learned(config, whole_dir / "run")
     _, part_dir = _toy(tmp_path_factory, "part")
     stopped = train_learned(config, part_dir / "run", max_chunks=3)

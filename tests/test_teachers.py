@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from rlvlmf_jax.oracle.base import EQUAL, FIRST, NO_PREFERENCE, SECOND, Oracle, PairBatch, Reason
-from rlvlmf_jax.oracle.teachers import (GTPreference, NoiseModel, SimulatedVLM, VLMErrorProfile,
-                                        segment_returns)
+from rlvlmf_jax.oracle.teachers import (Delayed, GTPreference, NoiseModel, SimulatedVLM,
+                                        VLMErrorProfile, random_state, segment_returns,
+                                        set_random_state)
 
 N = 40_000
 
@@ -98,3 +99,35 @@ def test_teachers_are_seeded_and_need_progress(synthetic):
         GTPreference().label(PairBatch(blank, blank))
     with pytest.raises(ValueError, match="epsilon"):
         NoiseModel(epsilon=2.0)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: GTPreference(NoiseModel(epsilon=0.3), seed=3),
+    lambda: SimulatedVLM(seed=3),
+    lambda: Delayed(SimulatedVLM(seed=3), latency_s=0.0),
+])
+def test_a_restored_random_stream_continues_where_it_was_saved(synthetic, make):
+    """What a checkpoint keeps of a noisy teacher: a fresh teacher given the saved state
+    labels the next session as the one that was never stopped does."""
+    pa, pb = synthetic
+    first, second = _pairs(pa[:500], pb[:500]), _pairs(pa[500:1000], pb[500:1000])
+    whole = make()
+    whole.label(first)
+    saved = random_state(whole)
+    expected = whole.label(second).labels
+    resumed = make()
+    assert set_random_state(resumed, saved)
+    np.testing.assert_array_equal(resumed.label(second).labels, expected)
+    assert not np.array_equal(make().label(second).labels, expected)  # fresh noise differs
+
+
+def test_oracles_without_a_random_stream_say_so():
+    class Plain:
+        def label(self, pairs):
+            raise AssertionError("not called")
+
+    assert random_state(Plain()) is None
+    assert set_random_state(Plain(), None)
+    assert not set_random_state(Plain(), '{"state": 1}')
+    with pytest.raises(ValueError, match="no random stream"):
+        Delayed(Plain(), 0.0).set_random_state('{"state": 1}')

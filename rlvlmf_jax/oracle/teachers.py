@@ -17,13 +17,16 @@ as the VLM clients, so a run switches teacher with one flag:
 
 Progress arrives per frame in the :class:`PairBatch` (``[N]`` for single images, the
 paper's setting, or ``[N, H]`` for segments of H frames). Teachers are numpy-only and
-seeded, so a run with a scripted teacher is reproducible.
+seeded, so a run with a scripted teacher is reproducible; their random stream goes into
+a run's checkpoints (:func:`random_state`), so a resumed run draws the noise the run
+that was never stopped would have drawn.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import heapq
+import json
 import threading
 import time
 
@@ -102,20 +105,57 @@ def _require_progress(pairs: PairBatch, who: str) -> tuple[np.ndarray, np.ndarra
     return np.asarray(pairs.progress_a), np.asarray(pairs.progress_b)
 
 
-class GTPreference(BaseOracle):
+class SeededTeacher(BaseOracle):
+    """A scripted teacher's random stream: one numpy generator, shared by the sessions
+    of every thread under the oracle's lock, saved and restored with a checkpoint."""
+
+    def __init__(self, seed: int = 0):
+        super().__init__()
+        self._rng = np.random.default_rng(seed)
+
+    def _draw(self, fn):
+        with self._lock:  # one RNG, sessions may come from several threads
+            return fn(self._rng)
+
+    def random_state(self) -> str:
+        """The generator's state as JSON (its 128-bit integers kept exact)."""
+        with self._lock:
+            return json.dumps(self._rng.bit_generator.state)
+
+    def set_random_state(self, state: str) -> None:
+        with self._lock:
+            self._rng.bit_generator.state = json.loads(state)
+
+
+def random_state(oracle) -> str | None:
+    """``oracle``'s random stream for a checkpoint; None for one without (VLM clients)."""
+    get = getattr(oracle, "random_state", None)
+    return get() if callable(get) else None
+
+
+def set_random_state(oracle, state: str | None) -> bool:
+    """Restores what :func:`random_state` saved; False if ``oracle`` cannot take it."""
+    if state is None:
+        return True
+    put = getattr(oracle, "set_random_state", None)
+    if not callable(put):
+        return False
+    put(state)
+    return True
+
+
+class GTPreference(SeededTeacher):
     """Labels from ground-truth progress, optionally through B-Pref's noise models."""
 
     def __init__(self, noise: NoiseModel = NoiseModel(), seed: int = 0):
-        super().__init__()
+        super().__init__(seed)
         self.noise = noise
-        self._rng = np.random.default_rng(seed)
 
     def label(self, pairs: PairBatch) -> LabelBatch:
         pa, pb = _require_progress(pairs, "GTPreference")
         ra = segment_returns(pa, self.noise.gamma)
         rb = segment_returns(pb, self.noise.gamma)
-        with self._lock:  # one RNG, sessions may come from several threads
-            labels, reasons = noisy_preferences(ra, rb, self.noise, self._rng)
+        labels, reasons = self._draw(lambda rng: noisy_preferences(ra, rb, self.noise, rng))
         return LabelBatch(labels, reasons)
 
 
@@ -156,7 +196,7 @@ class VLMErrorProfile:
         return self.correct_at_zero + (self.correct_at_one - self.correct_at_zero) * gap**self.shape
 
 
-class SimulatedVLM(BaseOracle):
+class SimulatedVLM(SeededTeacher):
     """A VLM stand-in whose accuracy and "unsure" rate depend on the progress gap.
 
     ``progress_range`` is the span of the task's progress (the gap is divided by it
@@ -165,12 +205,11 @@ class SimulatedVLM(BaseOracle):
 
     def __init__(self, profile: VLMErrorProfile = VLMErrorProfile(), progress_range: float = 1.0,
                  seed: int = 0):
-        super().__init__()
+        super().__init__(seed)
         if not progress_range > 0:
             raise ValueError(f"progress_range must be > 0, got {progress_range}")
         self.profile = profile
         self.progress_range = float(progress_range)
-        self._rng = np.random.default_rng(seed)
 
     def label(self, pairs: PairBatch) -> LabelBatch:
         pa, pb = _require_progress(pairs, "SimulatedVLM")
@@ -178,8 +217,7 @@ class SimulatedVLM(BaseOracle):
         gap = np.clip(np.abs(rb - ra) / self.progress_range, 0.0, 1.0)
         n = gap.shape[0]
         truth = np.where(rb > ra, SECOND, FIRST).astype(np.int8)
-        with self._lock:  # one RNG, sessions may come from several threads
-            draw_right, draw_unsure = self._rng.random(n), self._rng.random(n)
+        draw_right, draw_unsure = self._draw(lambda rng: (rng.random(n), rng.random(n)))
         right = draw_right < self.profile.correct(gap)
         labels = np.where(right, truth, 1 - truth).astype(np.int8)
         unsure = draw_unsure < self.profile.unsure(gap)
@@ -188,7 +226,7 @@ class SimulatedVLM(BaseOracle):
         return LabelBatch(labels, reasons)
 
 
-class SimulatedScore(BaseOracle):
+class SimulatedScore(SeededTeacher):
     """The VLM-Score baseline's offline teacher: a score in [0, 1] per image.
 
     ``score = clip(progress / progress_range + N(0, noise^2), 0, 1)``, and no score
@@ -202,18 +240,16 @@ class SimulatedScore(BaseOracle):
 
     def __init__(self, progress_range: float = 1.0, noise: float = 0.2, unsure: float = 0.1,
                  seed: int = 0):
-        super().__init__()
+        super().__init__(seed)
         if not progress_range > 0 or noise < 0 or not 0 <= unsure <= 1:
             raise ValueError("progress_range must be > 0, noise >= 0, unsure in [0, 1]")
         self.progress_range, self.noise, self.unsure = float(progress_range), noise, unsure
-        self._rng = np.random.default_rng(seed)
 
     def score(self, images: np.ndarray, progress: np.ndarray | None = None) -> ScoreBatch:
         if progress is None:
             raise ValueError("SimulatedScore needs the ground-truth progress of every image")
         p = np.asarray(progress, np.float64).reshape(len(images), -1)[:, -1]  # last frame
-        with self._lock:  # one RNG, sessions may come from several threads
-            noise, draw = self._rng.normal(size=p.shape), self._rng.random(p.shape)
+        noise, draw = self._draw(lambda rng: (rng.normal(size=p.shape), rng.random(p.shape)))
         scores = np.clip(p / self.progress_range + self.noise * noise, 0.0, 1.0)
         unsure = draw < self.unsure
         scores[unsure] = np.nan
@@ -265,6 +301,13 @@ class Delayed(BaseOracle):
         out = self.inner.label(pairs)  # thread-safe: teachers lock their own RNG
         time.sleep(max(0.0, deadline - time.monotonic()))
         return out
+
+    def random_state(self) -> str | None:
+        return random_state(self.inner)
+
+    def set_random_state(self, state: str | None) -> None:
+        if not set_random_state(self.inner, state):
+            raise ValueError(f"{type(self.inner).__name__} has no random stream to restore")
 
     def close(self) -> None:
         try:

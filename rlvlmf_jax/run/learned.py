@@ -23,6 +23,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from rlvlmf_jax import errors
+from rlvlmf_jax.oracle import teachers
 from rlvlmf_jax.pebble.loop import RLVLMF, LoopProgress, progress_bar_for
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop as gt_loop
@@ -79,6 +81,9 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
                          resume_step=progress.env_steps if resume else None)
     oracle = oracle if oracle is not None else make_teacher(config.oracle, algo.task, run_dir,
                                                             config.seed, config.pebble.feedback)
+    if restored is not None and not teachers.set_random_state(oracle, meta.get("teacher_rng")):
+        errors.note(f"{type(oracle).__name__} cannot take the checkpoint's teacher random "
+                    "stream: its labels from here on differ from an unstopped run's")
     pipeline = algo.pipeline(oracle, config.oracle.synchronous, progress)
     bar = progress_bar_for(config.steps, config.log.progress, progress.env_steps,
                            f"{config.task} learned/{config.oracle.kind} x{config.seeds}")
@@ -109,7 +114,8 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
             logger.log(progress.env_steps, per_seed, {**run_wide, **scalars})
             watch.check(state.seeds.sac, progress.env_steps)  # raises when every seed diverged
             if save:
-                ckpt.save(progress.env_steps, state, {"loop": progress.to_dict()})
+                ckpt.save(progress.env_steps, state, {"loop": progress.to_dict(),
+                                                      "teacher_rng": teachers.random_state(oracle)})
             _advance(bar, config, pipeline, metrics, scalars)
         analysis = {}
         if progress.env_steps >= config.steps:
