@@ -11,7 +11,9 @@ but not the numbers (beyond float rounding):
   ``reward.Conv2D``), ``--member-modes`` (the ensemble vmapped, one member after
   another, or members unrolled; see ``reward.map_members``); the authors' CNN at
   48x48, ensemble of 3, minibatch 64, ``--labels`` filled rows of a ``--capacity``
-  buffer, ``--epochs`` passes (no early stop);
+  buffer, ``--epochs`` passes (no early stop); ``--vmap-seeds S`` fits S copies under
+  ``jax.vmap`` as a run's ``learn`` does (S = 1 included: a vmapped while loop with a
+  batched trip count is another program than the plain one);
 * relabel: ``--blocks`` (``pebble.relabel_chunk``: frames rendered and scored at a
   time) over a CartPole replay of ``--replay`` stored frames.
 
@@ -45,7 +47,7 @@ QUICK = dict(conv_impls=["im2col"], member_modes=["map", "vmap"], labels=256,
 
 
 def time_fit(labels: int, capacity: int, epochs: int, conv_impl: str, member_mode: str,
-             repeats: int) -> dict:
+             repeats: int, vmap_seeds: int = 0) -> dict:
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (2, labels, 48, 48, 3), dtype=np.uint8)
     data = rwd.make_preference_dataset(frames[0], frames[1],
@@ -54,18 +56,27 @@ def time_fit(labels: int, capacity: int, epochs: int, conv_impl: str, member_mod
                                     network=rwd.RewardCNN(conv_impl=conv_impl),
                                     member_mode=member_mode)
     out = {}
+    if vmap_seeds:
+        stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * vmap_seeds), tree)  # noqa: E731
+        fit_seeds = jax.jit(jax.vmap(lambda s, d, k: rwd.fit_loop(
+            s, d, k, jnp.int32(epochs), jnp.float32(2.0), 64)))
+        args = (stack(state), stack(data), jax.random.split(jax.random.key(1), vmap_seeds))
+        fit = lambda: fit_seeds(*args)  # noqa: E731
+    else:
+        fit = lambda: rwd.fit(state, data, jax.random.key(1), max_epochs=epochs,  # noqa: E731
+                              acc_threshold=2.0)
 
     def run():
-        out["state"], out["metrics"] = rwd.fit(state, data, jax.random.key(1),
-                                               max_epochs=epochs, acc_threshold=2.0)
+        out["state"], out["metrics"] = fit()
         jax.block_until_ready(out["state"].params)
 
     first, best = timed(run, repeats)
-    updates = int(out["metrics"]["reward/updates"])
-    return {"conv_impl": conv_impl, "member_mode": member_mode,
+    metrics = jax.tree.map(lambda x: np.asarray(x).reshape(-1)[0], out["metrics"])
+    updates = int(metrics["reward/updates"])
+    return {"conv_impl": conv_impl, "member_mode": member_mode, "vmap_seeds": vmap_seeds,
             "updates": updates, "first_s": first, "best_s": best,
             "ms_per_update": 1e3 * best / updates,
-            "final_loss": float(out["metrics"]["reward/train_loss"])}
+            "final_loss": float(metrics["reward/train_loss"])}
 
 
 def time_relabel(stored: int, block: int, repeats: int) -> dict:
@@ -102,6 +113,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--quick", action="store_true", help="CPU smoke sizes")
     parser.add_argument("--conv-impls", nargs="+", choices=["xla", "im2col"])
     parser.add_argument("--member-modes", nargs="+", choices=["vmap", "map", "unroll"])
+    parser.add_argument("--vmap-seeds", type=int, default=0,
+                        help="fit this many seeds under jax.vmap, as a run does (0: plain fit)")
     for name in ("labels", "capacity", "epochs", "replay", "repeats"):
         parser.add_argument(f"--{name}", type=int)
     parser.add_argument("--blocks", type=int, nargs="+")
@@ -115,7 +128,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(json.dumps({"device": result["device"]}), flush=True)
     if args.skip != "fit":
         for impl, mode in itertools.product(args.conv_impls, args.member_modes):
-            row = time_fit(args.labels, args.capacity, args.epochs, impl, mode, args.repeats)
+            row = time_fit(args.labels, args.capacity, args.epochs, impl, mode, args.repeats,
+                           args.vmap_seeds)
             result["fit"].append(row)
             print(json.dumps(row), flush=True)
     if args.skip != "relabel":
@@ -128,7 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
             json.dump(result, f, indent=2)
     print(f"\n{result['device']}")
     for r in result["fit"]:
-        print(f"fit  {r['conv_impl']:>6} {r['member_mode']:>6}: "
+        print(f"fit  {r['conv_impl']:>6} {r['member_mode']:>6} vmap seeds {r['vmap_seeds']}: "
               f"{r['ms_per_update']:.3f} ms/update (compile+first {r['first_s']:.1f} s)")
     for r in result["relabel"]:
         print(f"relabel block {r['block']:>6}: {r['us_per_frame']:.2f} us/frame "
