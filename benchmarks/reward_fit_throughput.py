@@ -37,8 +37,9 @@ import numpy as np
 
 from _timing import device_name, fill_defaults, timed  # benchmarks/_timing.py
 from rlvlmf_jax import reward as rwd
-from rlvlmf_jax.sac import replay
+from rlvlmf_jax.sac import replay, rollout
 
+BATCH = 64  # pairs per minibatch (pebble.reward_batch's default)
 FULL = dict(conv_impls=["xla", "im2col"], member_modes=["vmap", "unroll"],
             labels=5000, capacity=20000, epochs=4, blocks=[1024, 4096, 16384],
             replay=500_000, repeats=2)
@@ -59,12 +60,12 @@ def time_fit(labels: int, capacity: int, epochs: int, conv_impl: str, member_mod
     if vmap_seeds:
         stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * vmap_seeds), tree)  # noqa: E731
         fit_seeds = jax.jit(jax.vmap(lambda s, d, k: rwd.fit_loop(
-            s, d, k, jnp.int32(epochs), jnp.float32(2.0), 64)))
+            s, d, k, jnp.int32(epochs), jnp.float32(2.0), BATCH)))
         args = (stack(state), stack(data), jax.random.split(jax.random.key(1), vmap_seeds))
         fit = lambda: fit_seeds(*args)  # noqa: E731
     else:
-        fit = lambda: rwd.fit(state, data, jax.random.key(1), max_epochs=epochs,  # noqa: E731
-                              acc_threshold=2.0)
+        fit = lambda: rwd.fit(state, data, jax.random.key(1), batch_size=BATCH,  # noqa: E731
+                              max_epochs=epochs, acc_threshold=2.0)
 
     def run():
         out["state"], out["metrics"] = fit()
@@ -83,15 +84,10 @@ def time_relabel(stored: int, block: int, repeats: int) -> dict:
     from rlvlmf_jax import envs
 
     task = envs.make("cartpole")
-    keys = jax.random.split(jax.random.key(0), 1024)
-    frames = jax.vmap(lambda k: task.frame_state(task.reset(k)))(keys)
+    states = jax.vmap(task.reset)(jax.random.split(jax.random.key(0), 1024))
+    frames = jax.vmap(task.frame_state)(states)
     frames = jax.tree.map(lambda x: jnp.resize(x, (stored,) + x.shape[1:]), frames)
-    example = jax.eval_shape(lambda: replay.Transition(
-        obs=jnp.zeros(task.observation_size), action=jnp.zeros(task.action_size),
-        reward=jnp.zeros(()), gt_reward=jnp.zeros(()), success=jnp.zeros(()),
-        next_obs=jnp.zeros(task.observation_size), terminated=jnp.zeros(()),
-        truncated=jnp.zeros(()), next_frame=jax.tree.map(lambda x: x[0], frames)))
-    buffer = replay.init(example, stored)
+    buffer = replay.init(rollout.transition_example(task, states), stored)
     buffer = buffer.replace(data=buffer.data._replace(next_frame=frames),
                             size=jnp.int32(stored))
     state = rwd.create_reward_state(jax.random.key(0), (48, 48, 3))
