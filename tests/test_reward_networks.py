@@ -24,7 +24,7 @@ def _images(seed, *shape, side=48):
 
 
 def test_reward_package_imports_no_env_oracle_render_or_rl_code():
-    allowed_root = {"rlvlmf_jax.reward"}
+    allowed_root = {"rlvlmf_jax.reward", "rlvlmf_jax._batching"}  # the latter: jax only
     banned = ("rlvlmf_jax.envs", "rlvlmf_jax.oracle", "rlvlmf_jax.render", "rlvlmf_jax.sac",
               "rlvlmf_jax.pebble", "rlvlmf_jax.run", "rlvlmf_jax.cli", "mujoco", "brax")
     for path in PKG.glob("*.py"):

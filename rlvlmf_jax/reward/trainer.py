@@ -24,6 +24,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from rlvlmf_jax._batching import batched_like
 from rlvlmf_jax.reward.losses import (PreferenceBatch, ScoreBatch, bradley_terry_loss,
                                       score_regression_loss)
 from rlvlmf_jax.reward.networks import (default_member_mode, init_ensemble, make_network,
@@ -204,7 +205,8 @@ def _epoch(state: RewardState, dataset, key: jax.Array, usable: jax.Array,
         return state, sums
 
     n_batches = (n_usable + batch_size - 1) // batch_size
-    state, sums = jax.lax.fori_loop(0, n_batches, body, (state, jnp.zeros((4, m))))
+    first, init = batched_like((jnp.int32(0), (state, jnp.zeros((4, m)))), key)
+    state, sums = jax.lax.fori_loop(first, n_batches, body, init)
     acc = jnp.mean(sums[0] / jnp.maximum(sums[1], 1.0))
     loss = jnp.mean(sums[2] / jnp.maximum(sums[3], 1.0))
     return state, acc, loss
@@ -230,7 +232,7 @@ def fit_loop(state: RewardState, dataset: PreferenceDataset | ScoreDataset, key:
 
     step0 = state.step
     zero = jnp.zeros((), jnp.float32)
-    init = (state, key, jnp.zeros((), jnp.int32), zero, zero)
+    init = batched_like((state, key, jnp.zeros((), jnp.int32), zero, zero), key)
     state, _, epochs, acc, loss = jax.lax.while_loop(cond, body, init)
     return state, {"reward/epochs": epochs, "reward/train_acc": acc,
                    "reward/train_loss": loss, "reward/updates": state.step - step0,

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import State
 
+from rlvlmf_jax._batching import batched_like
 from rlvlmf_jax.sac import learner
 from rlvlmf_jax.sac.replay import RewardFn, Transition
 
@@ -131,7 +132,7 @@ def eval_rollout(
         out = (frame, reward, alive)
         return (nxt, alive * (1.0 - nxt.done), ret + reward, success), out
 
-    init = (env, jnp.ones_like(zeros), zeros, zeros)
+    init = batched_like((env, jnp.ones_like(zeros), zeros, zeros), key)
     (last, alive, ret, success), (frames, rewards, alives) = jax.lax.scan(
         step, init, None, length=int(task.horizon)
     )
