@@ -205,8 +205,8 @@ def _epoch(state: RewardState, dataset, key: jax.Array, usable: jax.Array,
         return state, sums
 
     n_batches = (n_usable + batch_size - 1) // batch_size
-    first, init = batched_like((jnp.int32(0), (state, jnp.zeros((4, m)))), key)
-    state, sums = jax.lax.fori_loop(first, n_batches, body, init)
+    first, sums = batched_like((jnp.int32(0), jnp.zeros((4, m))), key)  # the state: batched by the caller
+    state, sums = jax.lax.fori_loop(first, n_batches, body, (state, sums))
     acc = jnp.mean(sums[0] / jnp.maximum(sums[1], 1.0))
     loss = jnp.mean(sums[2] / jnp.maximum(sums[3], 1.0))
     return state, acc, loss
@@ -232,7 +232,8 @@ def fit_loop(state: RewardState, dataset: PreferenceDataset | ScoreDataset, key:
 
     step0 = state.step
     zero = jnp.zeros((), jnp.float32)
-    init = batched_like((state, key, jnp.zeros((), jnp.int32), zero, zero), key)
+    epoch, acc, loss = batched_like((jnp.zeros((), jnp.int32), zero, zero), key)
+    init = (state, key, epoch, acc, loss)
     state, _, epochs, acc, loss = jax.lax.while_loop(cond, body, init)
     return state, {"reward/epochs": epochs, "reward/train_acc": acc,
                    "reward/train_loss": loss, "reward/updates": state.step - step0,
