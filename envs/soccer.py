@@ -7,7 +7,9 @@ MetaWorld: the ball within 0.07 m of the goal position (the goal body's origin o
 table, 0.1 m behind the goal line). GT progress, as the paper: -||ball - goal||.
 
 The paper starts the gripper close to the object; here the hand starts 0.1 m behind the
-ball, its claw tips at the ball's centre height, ready to push it. The goal is a mocap body so each environment of a batch can
+ball, its claw tips at the ball's centre height, ready to push it. The ball touches the
+claws' flat box pads (MetaWorld's pad size), not the capsules the other tasks use: a
+capsule deflects a pushed ball sideways. The goal is a mocap body so each environment of a batch can
 place it anywhere without a batched model. The object quaternion in the observation is
 scipy's (x, y, z, w), as MetaWorld's soccer observation.
 """
@@ -29,6 +31,9 @@ GOAL_LOW, GOAL_HIGH = (-0.1, 0.8), (0.1, 0.9)
 MIN_SEPARATION = 0.15
 SUCCESS_RADIUS = 0.07
 BALL_RADIUS = 0.026
+GOAL_DEPTH = 0.1  # goal line to the goal position
+MOUTH_HALF_WIDTH = 0.1  # MetaWorld's reward: beside the mouth beyond this |dx|
+PAD_HALF_THICKNESS = 0.003  # the box pads soccer's ball touches (sawyer_gripper.xml)
 
 
 def default_config() -> dict[str, Any]:
@@ -77,13 +82,20 @@ class Soccer(sawyer.SawyerTask):
 
     def _reward(self, data, action):
         """MetaWorld v2's soccer reward shape in [0, 10]: 3 x reach + 6.5 x in-place,
-        10 on success. In-place uses MetaWorld's x-weighted distance; the margins are the
-        nominal start distances (MetaWorld's per-episode margins need extra state)."""
+        10 on success. In-place uses MetaWorld's x-weighted distance, and MetaWorld's
+        penalty for a ball past the goal line beside the mouth (pushed along the outside
+        of a side net). The margins are the nominal start distances: MetaWorld's in-place
+        margin is the distance the ball has moved so far, which pays nothing for the
+        first push and needs the episode's start in the state."""
         del action
         ball, goal = self.ball_pos(data), self._goal(data)
         scale = jnp.array([3.0, 1.0, 1.0])
         to_goal = jnp.linalg.norm((ball - goal) * scale)
         in_place = sawyer.tolerance(to_goal, SUCCESS_RADIUS, margin=0.3)
+        goal_line = goal[1] - GOAL_DEPTH
+        beside = (ball[1] > goal_line) & (jnp.abs(ball[0] - goal[0]) > MOUTH_HALF_WIDTH)
+        penalty = 2.0 * (ball[1] - goal_line) / (1.0 - goal_line)
+        in_place = jnp.where(beside, jnp.clip(in_place - penalty, 0.0, 1.0), in_place)
         reach_margin = jnp.linalg.norm(jnp.asarray(BALL_INIT) - self.init_tcp)
         reach = sawyer.tolerance(jnp.linalg.norm(self.tcp(data) - ball), 0.02, reach_margin)
         reward = 3.0 * reach + 6.5 * in_place
@@ -118,5 +130,5 @@ def expert_policy(task: Soccer, state: State) -> jax.Array:
     in_line = (jnp.abs(ball[0] - goal[0]) < 0.02) | (ball[1] > goal[1] - 0.1)
     destination = jnp.where(in_line, goal, mouth)
     release = jnp.linalg.norm((ball - goal)[:2]) < 0.02
-    held_opening = 2 * (BALL_RADIUS + 0.008) / 0.1
+    held_opening = 2 * (BALL_RADIUS + PAD_HALF_THICKNESS) / 0.1
     return sawyer.grasp_and_carry(task, d, ball, destination, held_opening, BALL_INIT[2] - 0.012, release)

@@ -8,8 +8,12 @@
      Spliced at the top of each MetaWorld task scene by rlvlmf_jax.envs.sawyer, so the hand
      takes qpos[0:7] and the claws qpos[7:9].
      Every gripper geom is in group 2: hidden from the VLM's and reward model's images, as
-     the authors rendered the robot transparent. Claws are capsules (cheap in MJX) with
-     MetaWorld's pad length; only explicit <pair>s in each scene let them touch anything. -->
+     the authors rendered the robot transparent. Each claw carries two pads, and only
+     explicit <pair>s in each scene let either touch anything: a capsule with MetaWorld's
+     pad length (cheap in MJX; drawer-open and sweep-into use it), and a box of MetaWorld's
+     pad size (3 cm wide, 6 mm thick, 9 cm long) that soccer uses. A thin capsule cannot
+     push a ball: 3 mm off its axis the ball rolls off sideways within a few centimetres,
+     while the flat pad pushes it straight from up to 1 cm off centre. -->
 <mujocoinclude>
   <compiler angle="radian" autolimits="true"/>
   <!-- MetaWorld steps 5 x 2.5 ms per action; two 6.25 ms substeps give the same 12.5 ms
@@ -41,6 +45,8 @@
         <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
         <geom class="gripper" name="rightpad" type="capsule" fromto="0 0 -0.037 0 0 0.05"
               size="0.008" material="claw" friction="2 0.1 0.002"/>
+        <geom class="gripper" name="rightpad_box" type="box" size="0.015 0.003 0.045"
+              material="claw" friction="2 0.1 0.002"/>
         <site name="rightEndEffector" pos="0 0 -0.045" size="0.005"/>
       </body>
       <body name="leftclaw" pos="0 0.05 0" gravcomp="1">
@@ -48,6 +54,8 @@
         <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
         <geom class="gripper" name="leftpad" type="capsule" fromto="0 0 -0.037 0 0 0.05"
               size="0.008" material="claw" friction="2 0.1 0.002"/>
+        <geom class="gripper" name="leftpad_box" type="box" size="0.015 0.003 0.045"
+              material="claw" friction="2 0.1 0.002"/>
         <site name="leftEndEffector" pos="0 0 -0.045" size="0.005"/>
       </body>
     </body>

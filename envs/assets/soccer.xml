@@ -6,7 +6,7 @@
      The ball's joint damping (3e-4) stands in for rolling resistance: a ball rolling on
      a plane without it never stops, and a flick from random actions would roll it home
      (it stops within about 0.13 s here).
-     Contacts: ball-table, ball-claws, ball-goal walls, nothing else. -->
+     Contacts: ball-table, ball-claws (their flat box pads), ball-goal walls, nothing else. -->
 <mujoco model="soccer">
   <include file="sawyer_gripper.xml"/>
   <asset>
@@ -33,8 +33,8 @@
   </worldbody>
   <contact>
     <pair geom1="ball" geom2="table" condim="3"/>
-    <pair geom1="ball" geom2="rightpad" condim="3" solref="0.0125 1" solimp="0.95 0.99 0.001"/>
-    <pair geom1="ball" geom2="leftpad" condim="3" solref="0.0125 1" solimp="0.95 0.99 0.001"/>
+    <pair geom1="ball" geom2="rightpad_box" condim="3" solref="0.0125 1" solimp="0.95 0.99 0.001"/>
+    <pair geom1="ball" geom2="leftpad_box" condim="3" solref="0.0125 1" solimp="0.95 0.99 0.001"/>
     <pair geom1="ball" geom2="goal_back" condim="1"/>
     <pair geom1="ball" geom2="goal_left" condim="1"/>
     <pair geom1="ball" geom2="goal_right" condim="1"/>

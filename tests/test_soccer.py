@@ -1,0 +1,105 @@
+"""Soccer's contact and reward against independent references: the C MuJoCo for the
+push, and numpy with MetaWorld v2's formulas (our margins) for the dense reward."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from rlvlmf_jax import envs
+from rlvlmf_jax.envs.base import kinematics
+
+
+@pytest.fixture(scope="module")
+def task():
+    return envs.make("soccer")
+
+
+def _push(task, offset: float, grip: float, steps: int = 35) -> np.ndarray:
+    """Ball position after driving the hand straight at it along +y, ``offset`` to the
+    side, in the C MuJoCo (2 substeps per action, as the task steps)."""
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    hand = np.array([offset, 0.5, 0.07])
+    d.qpos[:3], d.mocap_pos[0] = hand, hand
+    mujoco.mj_forward(m, d)
+    for _ in range(steps):
+        d.mocap_pos[0] += [0.0, 0.01, 0.0]
+        d.ctrl[:] = [grip, -grip]
+        for _ in range(2):
+            mujoco.mj_step(m, d)
+    return d.body("soccer_ball").xpos.copy()
+
+
+@pytest.mark.parametrize("grip", (-1.0, 1.0))
+@pytest.mark.parametrize("offset", (0.0, 0.006, 0.012))
+def test_the_claws_push_the_ball_straight(task, offset, grip):
+    """The flat pads push the ball along the push even 12 mm off centre (a capsule claw
+    lost it sideways within a few centimetres from 3 mm off)."""
+    ball = _push(task, offset, grip)
+    assert ball[1] > 0.85, ball  # from y = 0.6, the hand's tips ending near 0.9
+    assert abs(ball[0]) < 0.01, ball
+
+
+def _reference_reward(tcp, ball, goal) -> float:
+    """MetaWorld v2's soccer reward in numpy, with our fixed margins."""
+    def tolerance(x, upper, margin):
+        d = max(x - upper, 0.0) / margin
+        return 1.0 / ((d * np.sqrt(9.0)) ** 2 + 1.0)
+
+    to_goal = np.linalg.norm((ball - goal) * [3.0, 1.0, 1.0])
+    in_place = tolerance(to_goal, 0.07, 0.3)
+    goal_line = goal[1] - 0.1
+    if ball[1] > goal_line and abs(ball[0] - goal[0]) > 0.1:
+        in_place = np.clip(in_place - 2 * (ball[1] - goal_line) / (1 - goal_line), 0.0, 1.0)
+    reach_margin = np.linalg.norm(np.array([0.0, 0.6, 0.026]) - [0.0, 0.5, 0.025])
+    reach = tolerance(np.linalg.norm(tcp - ball), 0.02, reach_margin)
+    return 10.0 if to_goal < 0.07 else 3.0 * reach + 6.5 * in_place
+
+
+PLACEMENTS = {  # ball xy, goal xy, hand xyz
+    "start": ((0.0, 0.6), (0.0, 0.9), (0.0, 0.5, 0.07)),
+    "at the ball": ((0.05, 0.65), (0.0, 0.85), (0.05, 0.65, 0.071)),
+    "in the mouth": ((0.02, 0.77), (0.0, 0.85), (0.0, 0.5, 0.07)),
+    "scored": ((0.0, 0.84), (0.0, 0.85), (0.0, 0.5, 0.07)),
+    "beside the net, past the line": ((0.13, 0.83), (0.0, 0.85), (0.13, 0.83, 0.07)),
+    "beside the net, before the line": ((0.13, 0.72), (0.0, 0.85), (0.0, 0.5, 0.07)),
+}
+
+
+@pytest.mark.parametrize("where", PLACEMENTS)
+def test_dense_reward_matches_metaworlds_formula(task, where):
+    ball_xy, goal_xy, hand = PLACEMENTS[where]
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    a = m.jnt_qposadr[m.joint("ball").id]
+    d.qpos[:3] = hand
+    d.qpos[a:a + 7] = [*ball_xy, 0.026, 1.0, 0.0, 0.0, 0.0]
+    d.mocap_pos[0], d.mocap_pos[1] = hand, [*goal_xy, 0.0]
+    mujoco.mj_forward(m, d)
+    tcp = 0.5 * (d.site("rightEndEffector").xpos + d.site("leftEndEffector").xpos)
+    expected = _reference_reward(tcp, d.body("soccer_ball").xpos, d.body("goal_whole").xpos)
+
+    data = kinematics(task.mjx_model, _mjx_data(task, d))
+    got = float(jax.jit(task._reward)(data, jnp.zeros(4)))
+    assert got == pytest.approx(expected, abs=2e-5)
+    if where == "beside the net, past the line":
+        # in-place would be ~0.09 without MetaWorld's penalty; the penalty empties it
+        assert got == pytest.approx(3.0 * _reach_only(tcp, d), abs=2e-5)
+
+
+def _reach_only(tcp, d) -> float:
+    ball = d.body("soccer_ball").xpos
+    margin = np.linalg.norm(np.array([0.0, 0.6, 0.026]) - [0.0, 0.5, 0.025])
+    x = max(np.linalg.norm(tcp - ball) - 0.02, 0.0) / margin
+    return 1.0 / ((3.0 * x) ** 2 + 1.0)
+
+
+def _mjx_data(task, d):
+    data = mjx.make_data(task.mjx_model)
+    return data.replace(qpos=jnp.asarray(d.qpos, data.qpos.dtype),
+                        mocap_pos=jnp.asarray(d.mocap_pos, data.mocap_pos.dtype))
