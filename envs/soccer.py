@@ -9,9 +9,9 @@ table, 0.1 m behind the goal line). GT progress, as the paper: -||ball - goal||.
 The paper starts the gripper close to the object; here the hand starts 0.1 m behind the
 ball, its claw tips at the ball's centre height, ready to push it. The ball touches the
 claws' flat box pads (MetaWorld's pad size), not the capsules the other tasks use: a
-capsule deflects a pushed ball sideways. The goal is a mocap body so each environment of a batch can
-place it anywhere without a batched model. The object quaternion in the observation is
-scipy's (x, y, z, w), as MetaWorld's soccer observation.
+capsule deflects a pushed ball sideways. The goal is a mocap body so each environment
+of a batch can place it anywhere without a batched model. The object quaternion in the
+observation is scipy's (x, y, z, w), as MetaWorld's soccer observation.
 """
 
 from __future__ import annotations
@@ -127,7 +127,7 @@ def expert_policy(task: Soccer, state: State) -> jax.Array:
     d = state.pipeline_state
     ball, goal = task.ball_pos(d), task._goal(d)
     mouth = goal + jnp.array([0.0, -0.16, 0.0])
-    in_line = (jnp.abs(ball[0] - goal[0]) < 0.02) | (ball[1] > goal[1] - 0.1)
+    in_line = (jnp.abs(ball[0] - goal[0]) < 0.02) | (ball[1] > goal[1] - GOAL_DEPTH)
     destination = jnp.where(in_line, goal, mouth)
     release = jnp.linalg.norm((ball - goal)[:2]) < 0.02
     held_opening = 2 * (BALL_RADIUS + PAD_HALF_THICKNESS) / 0.1

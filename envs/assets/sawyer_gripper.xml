@@ -12,8 +12,8 @@
      explicit <pair>s in each scene let either touch anything: a capsule with MetaWorld's
      pad length (cheap in MJX; drawer-open and sweep-into use it), and a box of MetaWorld's
      pad size (3 cm wide, 6 mm thick, 9 cm long) that soccer uses. A thin capsule cannot
-     push a ball: 3 mm off its axis the ball rolls off sideways within a few centimetres,
-     while the flat pad pushes it straight from up to 1 cm off centre. -->
+     push a ball: pushed 3 mm off its axis, the ball slides off sideways and ends 3 cm to
+     the side, 11 cm short; the flat pad pushes it straight from up to 1 cm off centre. -->
 <mujocoinclude>
   <compiler angle="radian" autolimits="true"/>
   <!-- MetaWorld steps 5 x 2.5 ms per action; two 6.25 ms substeps give the same 12.5 ms
