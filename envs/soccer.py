@@ -33,7 +33,6 @@ SUCCESS_RADIUS = 0.07
 BALL_RADIUS = 0.026
 GOAL_DEPTH = 0.1  # goal line to the goal position
 MOUTH_HALF_WIDTH = 0.1  # MetaWorld's reward: beside the mouth beyond this |dx|
-PAD_HALF_THICKNESS = 0.003  # the box pads soccer's ball touches (sawyer_gripper.xml)
 
 
 def default_config() -> dict[str, Any]:
@@ -130,5 +129,6 @@ def expert_policy(task: Soccer, state: State) -> jax.Array:
     in_line = (jnp.abs(ball[0] - goal[0]) < 0.02) | (ball[1] > goal[1] - GOAL_DEPTH)
     destination = jnp.where(in_line, goal, mouth)
     release = jnp.linalg.norm((ball - goal)[:2]) < 0.02
-    held_opening = 2 * (BALL_RADIUS + PAD_HALF_THICKNESS) / 0.1
+    pad_half_thickness = float(task.mj_model.geom("rightpad_box").size[1])  # the ball's pads
+    held_opening = 2 * (BALL_RADIUS + pad_half_thickness) / 0.1
     return sawyer.grasp_and_carry(task, d, ball, destination, held_opening, BALL_INIT[2] - 0.012, release)

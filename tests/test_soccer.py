@@ -45,19 +45,23 @@ def test_the_claws_push_the_ball_straight(task, offset, grip):
     assert abs(ball[0]) < 0.01, ball
 
 
+def _tolerance(x, upper, margin):
+    """MetaWorld's long-tail tolerance, 0.1 one margin beyond ``upper``."""
+    d = max(x - upper, 0.0) / margin
+    return 1.0 / ((d * np.sqrt(9.0)) ** 2 + 1.0)
+
+
+REACH_MARGIN = np.linalg.norm(np.array([0.0, 0.6, 0.026]) - [0.0, 0.5, 0.025])  # ball - tcp
+
+
 def _reference_reward(tcp, ball, goal) -> float:
     """MetaWorld v2's soccer reward in numpy, with our fixed margins."""
-    def tolerance(x, upper, margin):
-        d = max(x - upper, 0.0) / margin
-        return 1.0 / ((d * np.sqrt(9.0)) ** 2 + 1.0)
-
     to_goal = np.linalg.norm((ball - goal) * [3.0, 1.0, 1.0])
-    in_place = tolerance(to_goal, 0.07, 0.3)
+    in_place = _tolerance(to_goal, 0.07, 0.3)
     goal_line = goal[1] - 0.1
     if ball[1] > goal_line and abs(ball[0] - goal[0]) > 0.1:
         in_place = np.clip(in_place - 2 * (ball[1] - goal_line) / (1 - goal_line), 0.0, 1.0)
-    reach_margin = np.linalg.norm(np.array([0.0, 0.6, 0.026]) - [0.0, 0.5, 0.025])
-    reach = tolerance(np.linalg.norm(tcp - ball), 0.02, reach_margin)
+    reach = _tolerance(np.linalg.norm(tcp - ball), 0.02, REACH_MARGIN)
     return 10.0 if to_goal < 0.07 else 3.0 * reach + 6.5 * in_place
 
 
@@ -89,14 +93,8 @@ def test_dense_reward_matches_metaworlds_formula(task, where):
     assert got == pytest.approx(expected, abs=2e-5)
     if where == "beside the net, past the line":
         # in-place would be ~0.09 without MetaWorld's penalty; the penalty empties it
-        assert got == pytest.approx(3.0 * _reach_only(tcp, d), abs=2e-5)
-
-
-def _reach_only(tcp, d) -> float:
-    ball = d.body("soccer_ball").xpos
-    margin = np.linalg.norm(np.array([0.0, 0.6, 0.026]) - [0.0, 0.5, 0.025])
-    x = max(np.linalg.norm(tcp - ball) - 0.02, 0.0) / margin
-    return 1.0 / ((3.0 * x) ** 2 + 1.0)
+        reach = _tolerance(np.linalg.norm(tcp - d.body("soccer_ball").xpos), 0.02, REACH_MARGIN)
+        assert got == pytest.approx(3.0 * reach, abs=2e-5)
 
 
 def _mjx_data(task, d):

@@ -205,7 +205,8 @@ def _epoch(state: RewardState, dataset, key: jax.Array, usable: jax.Array,
         return state, sums
 
     n_batches = (n_usable + batch_size - 1) // batch_size
-    first, sums = batched_like((jnp.int32(0), jnp.zeros((4, m))), key)  # the state: batched by the caller
+    # the state comes batched from the caller; only the fresh counters need the tie
+    first, sums = batched_like((jnp.int32(0), jnp.zeros((4, m))), key)
     state, sums = jax.lax.fori_loop(first, n_batches, body, (state, sums))
     acc = jnp.mean(sums[0] / jnp.maximum(sums[1], 1.0))
     loss = jnp.mean(sums[2] / jnp.maximum(sums[3], 1.0))
