@@ -11,7 +11,10 @@ schedule (the paper's, for CartPole: 50 pairs every 5000 steps, 10000 labels,
 * ``env_steps_per_s`` -- env steps after pre-training over the wall time they took,
   boundary to boundary: what the run achieves with every host-side pause in it
   (labels absorbed, reward fits, relabelling, queries), compiles after the first
-  learned chunk excluded only by starting the count one chunk late;
+  learned chunk excluded only by starting the count one chunk late. The last chunk
+  holds the wait for every label still in flight when the steps run out (a slow
+  oracle's backlog, learned before the run ends); ``env_steps_per_s_before_drain``
+  leaves that chunk out, and ``chunk_walls_s`` lists every timed chunk;
 * ``labels`` -- labels per seed that came back, and how many were still in flight.
 
 A latency run reuses the compiled programs of the zero-latency run before it (same
@@ -79,6 +82,11 @@ def one_run(base: cfg.RunConfig, latency: float, in_flight: int,
         "env_steps_per_s_chunk_only": (len(steady) * chunk_steps
                                        / sum(r["time/chunk_s"] for r in steady))
         if steady else float("nan"),
+        "env_steps_per_s_before_drain": (
+            (len(steady) - 1) * chunk_steps / sum(r["time/wall_s"] for r in steady[:-1]))
+        if len(steady) > 1 else float("nan"),
+        "last_chunk_wall_s": steady[-1]["time/wall_s"] if steady else float("nan"),
+        "chunk_walls_s": [round(r["time/wall_s"], 3) for r in steady],
         "env_steps_per_s_end_to_end": config.seeds * config.steps / wall,
         "labels_sent_per_seed": summary.get("labels/sent_per_seed"),
         "labels_stored_per_seed": last.get("labels/count"),
@@ -137,8 +145,11 @@ def main(argv=None) -> int:
     if len(rows) > 1 and rows[0]["latency_s"] == 0:
         for r in rows[1:]:
             r["ratio_to_zero_latency"] = r["env_steps_per_s"] / rows[0]["env_steps_per_s"]
+            r["ratio_before_drain"] = (r["env_steps_per_s_before_drain"]
+                                       / rows[0]["env_steps_per_s_before_drain"])
             print(f"latency {r['latency_s']} s x {r['in_flight']} in flight: "
-                  f"{100 * r['ratio_to_zero_latency']:.1f}% of the zero-latency env steps/s")
+                  f"{100 * r['ratio_to_zero_latency']:.1f}% of the zero-latency env steps/s "
+                  f"({100 * r['ratio_before_drain']:.1f}% before the final wait for labels)")
     if args.out:
         Path(args.out).write_text(json.dumps({**info, "results": rows}, indent=2) + "\n")
     return 0
