@@ -101,11 +101,16 @@ def plumbing_env(xla_flags: str = "", **extra: str) -> dict[str, str]:
 
 
 def run_plumbing_child(args: list[str], *, cwd: Path, xla_flags: str = "",
-                       timeout: float = 2400) -> subprocess.CompletedProcess:
+                       timeout: float = 2400,
+                       xla_cache: bool = False) -> subprocess.CompletedProcess:
     """``python ARGS`` in a child process compiled for speed (see above), CPU only, with
     the caller's XLA flags; raises with the child's stderr tail if it fails. The
-    timeout only guards against a hang."""
-    proc = subprocess.run([sys.executable, *args], env=plumbing_env(xla_flags),
+    timeout only guards against a hang. ``xla_cache``: the child shares the tests' XLA
+    cache (XLA flags are part of its keys, so level-0 programs stay apart); otherwise an
+    ``rlvlmf`` command in it keeps no cache, rather than filling the user's."""
+    cache = {"JAX_COMPILATION_CACHE_DIR": _CACHE} if xla_cache else {"RLVLMF_COMPILE_CACHE": "0"}
+    env = plumbing_env(xla_flags, **cache)
+    proc = subprocess.run([sys.executable, *args], env=env,
                           capture_output=True, text=True, timeout=timeout, cwd=cwd)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc

@@ -179,7 +179,7 @@ def test_tiny_sweep_writes_every_output_and_the_table_matches_the_runs(tmp_path,
     not learning: conftest.PLUMBING_XLA_FLAGS); the rerun in this process."""
     out = tmp_path / "sweep"
     plumbing_child(["-m", "rlvlmf_jax.cli", "sweep", str(SWEEPS / "tiny_cpu.toml"),
-                    "--out", str(out)], cwd=tmp_path)
+                    "--out", str(out)], cwd=tmp_path, xla_cache=True)
     for name in ("index.md", "results.md", "results.csv", "curves.csv", "sweep.json",
                  "learning_curves.png", "label_accuracy_cartpole.png",
                  "label_accuracy_drawer-open.png", "reward_alignment_drawer-open.png"):

@@ -71,8 +71,9 @@ def _sweep(args) -> int:
             print(f"{spec.name}: {what}")
         return 0
     if not args.report_only:
-        from rlvlmf_jax.run.train_commands import run_errors
+        from rlvlmf_jax.run.train_commands import enable_compile_cache, run_errors
 
+        enable_compile_cache()  # as `rlvlmf train`: a re-run sweep reuses its programs
         try:
             sweep.run(grid, out)
         except run_errors() as err:  # the same one-line errors as `rlvlmf train`
