@@ -410,3 +410,17 @@ def test_a_pipeline_restored_from_tallies_counts_the_whole_run():
     resumed.close()
     assert stats["oracle/http_calls"] == 8.0 and stats["oracle/cost_usd"] == 1.0
     assert stats["labels/reason_refusal"] == 0.25
+
+
+def test_the_query_window_holds_the_last_episodes_whatever_num_envs():
+    """A seed's ring takes num_envs rows an iteration and num_envs episodes end every
+    `horizon` iterations, so the last W episodes are the last W * horizon rows: more
+    environments must not widen the window (it was W * horizon * num_envs)."""
+    from types import SimpleNamespace
+
+    from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram
+
+    task = SimpleNamespace(horizon=100, vlm_image_size=64)
+    config = PebbleConfig(window_episodes=7)
+    windows = {n: PebbleProgram(task, config, 100_000, n).window for n in (1, 4, 16)}
+    assert windows == {1: 700, 4: 700, 16: 700}

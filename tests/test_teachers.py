@@ -42,6 +42,23 @@ def test_stochastic_teacher_follows_bradley_terry(synthetic):
         assert abs(np.mean(labels[sel] == SECOND) - expected) < 0.03
 
 
+def test_myopia_changes_the_choice_but_not_skip_or_equal():
+    """B-Pref's get_label: skip and equal read the plain segment sums, only the choice
+    the discounted ones (hand-computed, gamma 0.5 on two-frame segments)."""
+    equal = GTPreference(NoiseModel(gamma=0.5, equal_threshold=0.1)).label(
+        _pairs(np.array([[1.0, 0.0]]), np.array([[0.0, 1.0]])))
+    assert equal.labels.tolist() == [EQUAL]  # sums 1 and 1, though 0.5 and 1 discounted
+    chosen = GTPreference(NoiseModel(gamma=0.5)).label(
+        _pairs(np.array([[1.0, 0.0]]), np.array([[0.0, 1.0]])))
+    assert chosen.labels.tolist() == [SECOND]  # the later frame weighs more
+    pa, pb = np.array([[0.3, 0.0], [0.0, 0.3]]), np.array([[0.1, 0.0], [0.0, 0.2]])
+    kept = GTPreference(NoiseModel(gamma=0.5, skip_threshold=0.2)).label(_pairs(pa, pb))
+    # row 0: plain max 0.3 > 0.2 is kept, though its discounted max is 0.15; row 1 too
+    assert kept.labels.tolist() == [FIRST, FIRST]
+    at = GTPreference(NoiseModel(skip_threshold=0.3)).label(_pairs(pa, pb))
+    assert at.labels.tolist() == [NO_PREFERENCE, NO_PREFERENCE]  # max == threshold: skipped
+
+
 def test_mistake_rate(synthetic):
     pa, pb = synthetic
     labels = GTPreference(NoiseModel(epsilon=0.2), seed=2).label(_pairs(pa, pb)).labels
@@ -52,7 +69,7 @@ def test_mistake_rate(synthetic):
 def test_skip_and_equal(synthetic):
     pa, pb = synthetic
     out = GTPreference(NoiseModel(skip_threshold=0.3, equal_threshold=0.05)).label(_pairs(pa, pb))
-    skip = np.maximum(pa, pb) < 0.3
+    skip = np.maximum(pa, pb) <= 0.3
     equal = (np.abs(pb - pa) < 0.05) & ~skip
     np.testing.assert_array_equal(out.labels[skip], NO_PREFERENCE)
     np.testing.assert_array_equal(out.labels[equal], EQUAL)

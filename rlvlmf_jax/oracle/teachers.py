@@ -62,7 +62,7 @@ class NoiseModel:
     epsilon: float = 0.0
     """Probability that a label (0/1) is flipped: an honest mistake."""
     skip_threshold: float = -np.inf
-    """Skip (label -1) when both segments' returns are below this value."""
+    """Skip (label -1) when neither segment's return is above this value."""
     equal_threshold: float = 0.0
     """Answer "equal" when |R1 - R0| is below this value (0 disables it)."""
 
@@ -80,10 +80,16 @@ class NoiseModel:
 
 
 def noisy_preferences(
-    returns_a: np.ndarray, returns_b: np.ndarray, noise: NoiseModel, rng: np.random.Generator
+    progress_a: np.ndarray, progress_b: np.ndarray, noise: NoiseModel, rng: np.random.Generator
 ) -> tuple[np.ndarray, tuple[str, ...]]:
-    """B-Pref's label rules, applied in its order: skip, equal, choose, mistake."""
-    ra, rb = np.asarray(returns_a, np.float64), np.asarray(returns_b, np.float64)
+    """B-Pref's label rules for segments of per-frame progress (``[N]`` or ``[N, H]``),
+    with its precedence: skip, then equal, over a choice that may be a mistake.
+
+    As B-Pref's ``get_label``: skip and equal read the plain segment sums (skip when
+    neither is above ``skip_threshold``); only the choice reads the myopic, discounted
+    sums (``gamma``)."""
+    plain_a, plain_b = segment_returns(progress_a), segment_returns(progress_b)
+    ra, rb = segment_returns(progress_a, noise.gamma), segment_returns(progress_b, noise.gamma)
     n = ra.shape[0]
     if np.isinf(noise.beta):
         second = rb > ra
@@ -94,9 +100,9 @@ def noisy_preferences(
     flip = rng.random(n) < noise.epsilon
     labels[flip] = 1 - labels[flip]
     reasons = np.full(n, Reason.OK, dtype=object)
-    equal = np.abs(rb - ra) < noise.equal_threshold
+    equal = np.abs(plain_b - plain_a) < noise.equal_threshold
     labels[equal], reasons[equal] = EQUAL, Reason.EQUAL
-    skip = np.maximum(ra, rb) < noise.skip_threshold
+    skip = np.maximum(plain_a, plain_b) <= noise.skip_threshold
     labels[skip], reasons[skip] = NO_PREFERENCE, Reason.SKIP
     return labels, tuple(reasons)
 
@@ -155,9 +161,7 @@ class GTPreference(SeededTeacher):
 
     def label(self, pairs: PairBatch) -> LabelBatch:
         pa, pb = _require_progress(pairs, "GTPreference")
-        ra = segment_returns(pa, self.noise.gamma)
-        rb = segment_returns(pb, self.noise.gamma)
-        labels, reasons = self._draw(lambda rng: noisy_preferences(ra, rb, self.noise, rng))
+        labels, reasons = self._draw(lambda rng: noisy_preferences(pa, pb, self.noise, rng))
         return LabelBatch(labels, reasons)
 
 

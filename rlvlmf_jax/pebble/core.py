@@ -158,7 +158,11 @@ class PebbleProgram:
         config.validate()
         self.task, self.config = task, config
         self.capacity = buffer_capacity
-        self.window = max(1, config.window_episodes * task.horizon * num_envs)
+        # A seed's ring takes num_envs rows an iteration, and num_envs episodes end every
+        # `horizon` iterations: window_episodes episodes are window_episodes * horizon
+        # rows whatever num_envs (env_steps counts all of a seed's environments).
+        del num_envs
+        self.window = max(1, config.window_episodes * task.horizon)
         self.oracle_size = config.oracle_image_size or task.vlm_image_size
 
     # ------------------------------------------------------------------ state
