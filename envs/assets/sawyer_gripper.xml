@@ -1,10 +1,12 @@
 <!-- The part of MetaWorld's Sawyer scene that its policies control: a mocap body welded to
      the hand, and two slide-joint claws driven by motors with the action's last entry
      (ctrl = [grip, -grip], as MetaWorld's do_simulation). The arm is not simulated.
-     Claw ranges are MetaWorld's (0..0.04 and -0.03..0); they close at MetaWorld's speed
-     (0.1 m/s at full effort) but with 10 N instead of 100 N behind 100 kg of armature:
-     MetaWorld's force would push the claws deep into a 40 g ball through MJX's soft
-     contacts, and 10 N already holds ten times what any object here weighs.
+     Claw ranges are MetaWorld's (0..0.04 and -0.03..0). MetaWorld's claws are position
+     servos (kp 400 against damping 1000 and 100 kg of armature) that close in about 14
+     steps (about 0.3 m/s); these are 10 N motors against damping 100, about 0.1 m/s and
+     32 steps to close: MetaWorld's force would push the claws deep into a 40 g ball
+     through MJX's soft contacts, and 10 N already holds ten times what any object here
+     weighs.
      Spliced at the top of each MetaWorld task scene by rlvlmf_jax.envs.sawyer, so the hand
      takes qpos[0:7] and the claws qpos[7:9].
      Every gripper geom is in group 2: hidden from the VLM's and reward model's images, as

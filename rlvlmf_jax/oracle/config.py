@@ -276,8 +276,8 @@ def load_config_file(path: str | os.PathLike | None) -> ConfigFile:
     path = Path(path)
     if not path.is_file():
         raise OracleConfigError(f"no oracle config file {path}")
-    text = path.read_text()
-    try:
+    try:  # UnicodeDecodeError is a ValueError
+        text = path.read_text()
         raw = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except (ValueError, tomllib.TOMLDecodeError) as err:
         raise OracleConfigError(f"{path}: cannot parse: {err}") from None

@@ -106,6 +106,11 @@ class PebbleConfig:
         if self.feedback not in FEEDBACK:
             raise ValueError(f"pebble.feedback must be one of {', '.join(FEEDBACK)}, "
                              f"got {self.feedback!r}")
+        if self.network not in ("cnn", "resnet18"):
+            raise ValueError(f"pebble.network must be cnn or resnet18, got {self.network!r}")
+        if self.oracle_image_size < 0:
+            raise ValueError(f"pebble.oracle_image_size must be >= 0 (0: the task's VLM size), "
+                             f"got {self.oracle_image_size}")
         if self.budget < 0 or self.unsup_steps < 0:
             raise ValueError("pebble.budget and pebble.unsup_steps must be >= 0")
         smallest = rwd.RewardCNN().min_side() if self.network == "cnn" else 1

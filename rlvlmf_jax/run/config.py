@@ -148,6 +148,8 @@ class RunConfig:
             raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
         if self.seeds < 1:
             raise ValueError(f"seeds must be >= 1, got {self.seeds}")
+        if not 0 <= self.seed < 2**32:  # what a jax.random key holds
+            raise ValueError(f"seed must be in [0, 2**32), got {self.seed}")
         for section in (self.sac, self.train, self.eval, self.log, self.pebble, self.oracle):
             section.validate()
         chunk = self.train.chunk_steps  # >= 1 now
@@ -285,7 +287,7 @@ def preset_path(name_or_path: str) -> Path:
 def load_preset(path: Path) -> dict[str, Any]:
     try:
         return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:  # resolve() names the file
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:  # resolve() names the file
         raise ConfigError(f"not valid TOML: {err}") from None
 
 
@@ -333,6 +335,7 @@ def resolve(
         path = preset_path(preset)
         for layer, values in preset_layers(path):
             try:
+                check_overrides(values)  # a preset's task= or reward= would be dropped
                 config = apply(config, values)
             except ConfigError as err:
                 raise ConfigError(f"{layer}: {err}") from None
@@ -380,9 +383,15 @@ def load(path: Path) -> RunConfig:
         raise ConfigError(f"{path} is not a run config (not a JSON object)")
     data.pop("_about", None)
     try:
-        return from_dict(data)
+        config = from_dict(data)
     except (ConfigError, ValueError, TypeError) as err:
         raise ConfigError(f"{path}: {err}") from None
+    from rlvlmf_jax import envs
+
+    if config.task not in envs.names():
+        raise ConfigError(f"{path}: unknown task {config.task!r}; known tasks: "
+                          f"{', '.join(envs.names())}")
+    return config
 
 
 def diff(a: RunConfig, b: RunConfig, prefix: str = "") -> list[str]:

@@ -125,7 +125,7 @@ def load(path: Path | str, seeds: int | None = None, extra: dict[str, Any] | Non
         raise cfg.ConfigError(f"no sweep file {path}")
     try:
         raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise cfg.ConfigError(f"{path}: {err}") from None
     try:
         return _resolve(raw, path, seeds, extra or {})
@@ -154,6 +154,16 @@ def _table(raw: dict, key: str, names: tuple[str, ...] | None = None) -> dict[st
     return value
 
 
+def _tables_of(raw: dict, key: str, names: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """``[key]``: a sub-table of overrides per name (``[task_overrides.cartpole]``)."""
+    value = _table(raw, key, names)
+    for name, sub in value.items():
+        if not isinstance(sub, dict):
+            raise cfg.ConfigError(f"[{key}] {name} must be a table of overrides "
+                                  f"([{key}.{name}]), got {sub!r}")
+    return value
+
+
 def _whole(value: Any, key: str) -> int:
     """An integer sweep setting (TOML's 5, or "5" from the command line)."""
     try:
@@ -177,15 +187,22 @@ def _resolve(raw: dict, path: Path, seeds: int | None, extra: dict[str, Any]) ->
         raise cfg.ConfigError("seeds must be >= 1")
     seed = _whole(raw.get("seed", 0), "seed")
     presets = _table(raw, "presets", tasks)
+    bad_preset = [t for t, p in presets.items() if not isinstance(p, str)]
+    if bad_preset:
+        raise cfg.ConfigError(f"[presets] {bad_preset[0]} must be a preset name or path, "
+                              f"got {presets[bad_preset[0]]!r}")
     common = _table(raw, "overrides")
-    per_task = _table(raw, "task_overrides", tasks)
-    per_method = _table(raw, "method_overrides", methods)
+    per_task = _tables_of(raw, "task_overrides", tasks)
+    per_method = _tables_of(raw, "method_overrides", methods)
     vlm = _table(raw, "vlm")
     cost = _table(raw, "cost")
     metrics = {t: str(_table(raw, "metrics", tasks).get(t, default_metric(t))) for t in tasks}
     bad = sorted(set(cost) - {"usd_per_call"})
     if bad:
         raise cfg.ConfigError(f"unknown [cost] key {bad[0]!r} (known: usd_per_call)")
+    price = cost.get("usd_per_call", 0.0)
+    if isinstance(price, bool) or not isinstance(price, (int, float)) or not price >= 0:
+        raise cfg.ConfigError(f"[cost] usd_per_call must be a number >= 0, got {price!r}")
     runs = []
     for task in tasks:
         for name in methods:

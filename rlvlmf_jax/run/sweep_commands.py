@@ -82,6 +82,9 @@ def _sweep(args) -> int:
         raise UsageError(f"{out} holds no sweep (no sweep.json); run without --report-only")
     if not multihost.is_primary():  # process 0 of a run over several writes the report
         return 0
-    sweep_report.write_report(out)
+    try:
+        sweep_report.write_report(out)
+    except cfg.ConfigError as err:
+        raise UsageError(str(err)) from None
     print(f"sweep: {out / 'index.md'}", file=sys.stderr)
     return 0

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from rlvlmf_jax.run.config import ConfigError
 from rlvlmf_jax.run.logger import read, summarize
 from rlvlmf_jax.run.sweep import CALLS_PER_LABEL, METAWORLD, METHODS
 
@@ -31,10 +32,25 @@ COLOURS = ("#2c6fbb", "#d35400", "#27ae60", "#8e44ad", "#c0392b", "#7f8c8d", "#1
            "#f1c40f")
 
 
+_RECORD_KEYS = ("title", "tasks", "runs", "metrics", "usd_per_call")
+
+
+def read_record(path: Path) -> dict[str, Any]:
+    """A sweep's ``sweep.json``; a damaged one is a one-line ConfigError naming it."""
+    try:
+        sweep = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ConfigError(f"{path} is not a readable sweep record: {err}") from None
+    missing = [k for k in _RECORD_KEYS if not isinstance(sweep, dict) or k not in sweep]
+    if missing or not isinstance(sweep["runs"], list):
+        raise ConfigError(f"{path} is not a sweep record (no {missing[0] if missing else 'runs list'})")
+    return sweep
+
+
 def collect(out: Path) -> dict[str, Any]:
     """Everything the outputs need, from ``out/sweep.json`` and the run directories."""
     out = Path(out)
-    sweep = json.loads((out / "sweep.json").read_text())
+    sweep = read_record(out / "sweep.json")
     runs = []
     for rec in sweep["runs"]:
         row = {"task": rec["task"], "method": rec["method"], "status": rec["status"],

@@ -88,6 +88,11 @@ class TeacherConfig:
             raise ValueError(f"oracle.kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
         if not 0 <= self.latency_s < math.inf or self.in_flight < 1:  # NaN fails too
             raise ValueError("oracle.latency_s must be finite and >= 0 and oracle.in_flight >= 1")
+        from rlvlmf_jax.oracle.mock_rules import RULES
+
+        if self.mock_rule not in RULES:
+            raise ValueError(f"oracle.mock_rule must be one of {', '.join(RULES)}, got "
+                             f"{self.mock_rule!r}")
         try:  # B-Pref's noise settings follow the teacher's own rules
             self.noise()
         except ValueError as err:

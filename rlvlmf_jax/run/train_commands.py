@@ -143,9 +143,16 @@ def _config_from_args(args, task: str | None, words: list[str], base: cfg.RunCon
         if getattr(args, key, None) is not None:
             overrides[key] = getattr(args, key)
     if base is None:
-        return cfg.resolve(task, args.reward or "gt", args.config, overrides)
-    _check_restated(base, task, args.reward, args.config)
-    return cfg.validated(cfg.apply(base, overrides))
+        config = cfg.resolve(task, args.reward or "gt", args.config, overrides)
+    else:
+        _check_restated(base, task, args.reward, args.config)
+        config = cfg.validated(cfg.apply(base, overrides))
+    labeller = [flag for flag, key, _ in (("--oracle", "oracle", None), *_VLM_FLAGS)
+                if getattr(args, key, None) is not None]
+    if labeller and config.reward != "learned":
+        raise cfg.ConfigError(f"{', '.join(labeller)} choose who labels the pairs of "
+                              f"--reward learned; this run's reward is {config.reward}")
+    return config
 
 
 def _check_restated(base: cfg.RunConfig, task: str | None, reward: str | None,
@@ -178,6 +185,9 @@ def _train(args) -> int:
         task, words = _split_words(args)
         if args.resume:
             run_dir = Path(args.resume)
+            if args.out and Path(args.out).resolve() != run_dir.resolve():
+                raise cfg.ConfigError(f"--resume continues {run_dir} in place; --out "
+                                      f"{args.out} names another directory")
             if not (run_dir / "config.json").is_file():
                 raise cfg.ConfigError(f"--resume: {run_dir} holds no run (no config.json)")
             base = cfg.load(run_dir / "config.json")

@@ -25,6 +25,7 @@ seed in ``SeedState.reward_params`` so a learned reward model can live in the st
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable
 
 import jax
@@ -79,8 +80,12 @@ class TrainConfig:
         if self.num_envs < 1:
             raise ValueError(f"train.num_envs must be >= 1, got {self.num_envs}")
         u = self.num_envs * self.updates_per_step
-        if not u > 0:
-            raise ValueError(f"train.updates_per_step must be > 0, got {self.updates_per_step}")
+        if not 0 < u < math.inf:  # NaN fails too
+            raise ValueError(f"train.updates_per_step must be finite and > 0, got "
+                             f"{self.updates_per_step}")
+        if u < 1e-6:
+            raise ValueError(f"train.num_envs * train.updates_per_step = {u:g}: fewer than one "
+                             "update per million iterations")
         whole = abs(u - round(u)) < 1e-9 if u >= 1 else abs(1 / u - round(1 / u)) < 1e-6
         if not whole:
             raise ValueError(

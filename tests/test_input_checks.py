@@ -1,0 +1,108 @@
+"""Bad input found by probing the CLI: each is a one-line error (exit 2) before any run
+directory or compile, where it used to train on in silence or end in a traceback."""
+
+import json
+
+import pytest
+
+from rlvlmf_jax import cli
+from rlvlmf_jax.run import config as cfg
+
+
+def _refused(capsys, argv: list[str], *phrases: str) -> str:
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    for phrase in phrases:
+        assert phrase in err, err
+    return err
+
+
+def test_labeller_flags_need_a_learned_reward(capsys, tmp_path):
+    out = tmp_path / "run"
+    _refused(capsys, ["train", "cartpole", "--oracle", "gt", "--out", str(out)],
+             "--oracle", "--reward learned", "reward is gt")
+    _refused(capsys, ["train", "cartpole", "--reward", "sparse", "--backend", "openai",
+                      "--out", str(out)], "--backend", "reward is sparse")
+    assert not out.exists()
+
+
+def test_a_preset_may_not_set_the_task_or_the_reward(capsys, tmp_path):
+    for key, value in (("reward", "learned"), ("task", "drawer-open")):
+        preset = tmp_path / f"{key}.toml"
+        preset.write_text(f'{key} = "{value}"\n')
+        _refused(capsys, ["train", "cartpole", "--config", str(preset)],
+                 str(preset), f"{key!r} is not an override")
+
+
+@pytest.mark.parametrize("override, phrase", [
+    ("train.updates_per_step=inf", "finite and > 0"),
+    ("train.updates_per_step=1e-30", "fewer than one update per million"),
+    ("seed=1e30", "seed must be in [0, 2**32)"),
+    ("seed=-1", "seed must be in [0, 2**32)"),
+])
+def test_numbers_a_run_cannot_use(capsys, override, phrase):
+    _refused(capsys, ["train", "cartpole", override], phrase)
+
+
+@pytest.mark.parametrize("override, phrase", [
+    ("pebble.network=bogus", "pebble.network must be cnn or resnet18"),
+    ("pebble.oracle_image_size=-5", "pebble.oracle_image_size must be >= 0"),
+    ("oracle.mock_rule=bogus", "oracle.mock_rule must be one of"),
+])
+def test_learned_run_settings_are_checked_up_front(capsys, tmp_path, override, phrase):
+    out = tmp_path / "run"
+    _refused(capsys, ["train", "cartpole", "--reward", "learned", "--oracle", "mock-vlm",
+                      override, "--out", str(out)], phrase)
+    assert not out.exists()
+
+
+def test_files_that_are_not_utf8_are_named(capsys, tmp_path):
+    preset = tmp_path / "latin1.toml"
+    preset.write_bytes(b"steps = 1000 # caf\xe9\n")
+    _refused(capsys, ["train", "cartpole", "--config", str(preset)], str(preset), "TOML")
+    sweep = tmp_path / "latin1_sweep.toml"
+    sweep.write_bytes(b"tasks = ['cartpole'] # caf\xe9\n")
+    _refused(capsys, ["sweep", str(sweep), "--list"], str(sweep))
+
+
+def test_a_saved_config_with_an_unknown_task_is_refused(capsys, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    saved = cfg.to_dict(cfg.RunConfig())
+    saved["task"] = "nosuchtask"
+    (run / "config.json").write_text(json.dumps(saved))
+    _refused(capsys, ["eval", str(run)], "unknown task 'nosuchtask'")
+    _refused(capsys, ["train", "--resume", str(run)], "unknown task 'nosuchtask'")
+
+
+def test_resume_refuses_an_out_elsewhere(capsys, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg.save(cfg.RunConfig(), run / "config.json")
+    _refused(capsys, ["train", "--resume", str(run), "--out", str(tmp_path / "other")],
+             "continues", "in place")
+
+
+@pytest.mark.parametrize("table, phrase", [
+    ("[task_overrides]\ncartpole = 5\n", "[task_overrides] cartpole must be a table"),
+    ("[method_overrides]\ngt-dense = 5\n", "[method_overrides] gt-dense must be a table"),
+    ("[presets]\ncartpole = 5\n", "[presets] cartpole must be a preset name"),
+    ("[cost]\nusd_per_call = 'abc'\n", "usd_per_call must be a number"),
+])
+def test_sweep_tables_of_the_wrong_type(capsys, tmp_path, table, phrase):
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text("tasks = ['cartpole']\nmethods = ['gt-dense']\nseeds = 1\n" + table)
+    _refused(capsys, ["sweep", str(sweep), "--list"], phrase)
+
+
+@pytest.mark.parametrize("record", ["{not json", "{}", '{"title": "t", "tasks": [], '
+                                    '"runs": 3, "metrics": {}, "usd_per_call": 0}'])
+def test_report_only_on_a_damaged_sweep_record(capsys, tmp_path, record):
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text("tasks = ['cartpole']\nmethods = ['gt-dense']\nseeds = 1\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "sweep.json").write_text(record)
+    _refused(capsys, ["sweep", str(sweep), "--report-only", "--out", str(out)],
+             "sweep.json", "sweep record")
