@@ -317,6 +317,20 @@ def test_settings_that_change_the_answer_are_in_the_cache_key(server, monkeypatc
         assert len(cache) == len(variants)
 
 
+def test_an_analysis_cut_by_the_token_limit_is_counted_not_labelled(server, monkeypatch):
+    """Two-stage prompting: an analysis that hit max_tokens is a counted ``truncated``
+    answer; its labelling stage is not asked to read half an analysis."""
+    pairs, _ = make_pairs(2)
+    server.inject("truncated")  # the first request: pair 0's analysis
+    with make_oracle(server, "openai", monkeypatch, max_in_flight=1,
+                     prompt="two_stage") as oracle:
+        out = oracle.label(pairs)
+        stats = oracle.stats()
+    assert out.reasons == ("truncated", "ok") and out.labels[0] == -1
+    assert server.counts["requests"] == 3  # pair 0: the analysis only; pair 1: both stages
+    assert stats["reason/truncated"] == 1
+
+
 def test_a_failed_answer_is_final_only_for_its_settings(server, monkeypatch, tmp_path):
     pairs, expected = make_pairs(1)
     server.inject("truncated")

@@ -425,7 +425,7 @@ class VLMOracle:
         calls.append(self._call(cfg.backend.model, prompts.analysis_parts(goal, img_a, img_b),
                                 "analysis"))
         first = calls[-1]
-        if first["finish"] == "refusal" or not (first["text"] or "").strip():
+        if _no_analysis(first):
             return NO_PREFERENCE, None, failure_reason(first["text"], first["finish"])
         calls.append(self._call(self.label_model, [prompts.labeling_text(goal, first["text"])],
                                 "labeling", final=True))
@@ -437,10 +437,17 @@ class VLMOracle:
         calls.append(self._call(self.config.backend.model, prompts.score_parts(goal, images[0]),
                                 "analysis"))
         first = calls[-1]
-        if first["finish"] == "refusal" or not (first["text"] or "").strip():
+        if _no_analysis(first):
             return NO_PREFERENCE, None, failure_reason(first["text"], first["finish"])
         calls.append(self._call(self.label_model,
                                 [prompts.score_labeling_text(goal, first["text"])], "labeling",
                                 final=True))
         score, reason = parse_score(calls[-1]["text"], calls[-1]["finish"])
         return NO_PREFERENCE, None if np.isnan(score) else float(score), reason
+
+
+def _no_analysis(call: dict) -> bool:
+    """An analysis stage that gives the labelling stage nothing sound to read: refused,
+    empty, or cut by the token limit (a label from half an analysis would be counted as
+    an answer; this way it is counted as ``truncated``)."""
+    return call["finish"] in ("refusal", "length") or not (call["text"] or "").strip()
