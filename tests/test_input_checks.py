@@ -106,3 +106,27 @@ def test_report_only_on_a_damaged_sweep_record(capsys, tmp_path, record):
     (out / "sweep.json").write_text(record)
     _refused(capsys, ["sweep", str(sweep), "--report-only", "--out", str(out)],
              "sweep.json", "sweep record")
+
+
+def test_a_nan_target_entropy_is_refused(capsys):
+    _refused(capsys, ["train", "cartpole", "sac.target_entropy=nan"], "sac.target_entropy")
+
+
+def test_a_suppressed_context_is_not_the_reason_given():
+    """`raise ... from None` hides its context: the message is the error's own."""
+    from rlvlmf_jax.run.checkpoint import _first_line
+
+    try:
+        try:
+            raise StopIteration(0)
+        except StopIteration:
+            raise ValueError("Expecting value: line 1 column 1") from None
+    except ValueError as err:
+        assert _first_line(err) == "Expecting value: line 1 column 1"
+    try:
+        try:
+            raise OSError("tensorstore: file missing")
+        except OSError as inner:
+            raise RuntimeError("orbax could not read") from inner
+    except RuntimeError as err:
+        assert _first_line(err) == "tensorstore: file missing"

@@ -262,8 +262,13 @@ def _shapes(tree: Any) -> list[list[int]]:
 
 
 def _first_line(err: BaseException) -> str:
-    """The first line of the innermost cause (orbax wraps tensorstore's own message)."""
-    while err.__cause__ is not None or err.__context__ is not None:
-        err = err.__cause__ or err.__context__
+    """The first line of the innermost cause (orbax wraps tensorstore's own message).
+    A context the raiser suppressed (``raise ... from None``) is not a cause: json's
+    decode error hides the StopIteration it was raised beside."""
+    while True:
+        inner = err.__cause__ or (None if err.__suppress_context__ else err.__context__)
+        if inner is None:
+            break
+        err = inner
     text = str(err).strip().splitlines()
     return (text[0] if text else type(err).__name__)[:240]

@@ -69,6 +69,9 @@ class SACConfig:
         if not 0 < self.init_temperature < math.inf:
             raise ValueError(f"sac.init_temperature must be finite and > 0, got "
                              f"{self.init_temperature}")
+        if self.target_entropy is not None and not math.isfinite(self.target_entropy):
+            raise ValueError(f"sac.target_entropy must be finite (or none: -|A|), got "
+                             f"{self.target_entropy}")
         if not self.log_std_min < self.log_std_max:
             raise ValueError("sac.log_std_min must be below sac.log_std_max")
         if self.compute_dtype not in ("float32", "bfloat16"):
