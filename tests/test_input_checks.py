@@ -130,3 +130,12 @@ def test_a_suppressed_context_is_not_the_reason_given():
             raise RuntimeError("orbax could not read") from inner
     except RuntimeError as err:
         assert _first_line(err) == "tensorstore: file missing"
+
+
+def test_sweep_overrides_may_follow_the_options(capsys, tmp_path):
+    """`rlvlmf sweep F --out D key=value`, as the docs write it, reads the override
+    (here one that is refused, so nothing trains)."""
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text("tasks = ['cartpole']\nmethods = ['gt-dense']\nseeds = 1\n")
+    _refused(capsys, ["sweep", str(sweep), "--out", str(tmp_path / "out"), "--list",
+                      "sac.batch_size=0"], "sac.batch_size must be >= 1")

@@ -29,8 +29,10 @@ examples:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "sweep",
+    from rlvlmf_jax.run.train_commands import add_intermixed_parser
+
+    p = add_intermixed_parser(  # KEY=VALUE overrides before or after the options
+        subparsers, "sweep",
         help="run tasks x methods x seeds and draw the paper's figures and tables",
         description="Runs every (task, method) of a sweep file, one after another, each "
         "with its seeds vmapped (and sharded over every local device), then writes "

@@ -50,7 +50,8 @@ class _IntermixedParser(argparse.ArgumentParser):
             self._inner = False
 
 
-def _add_parser(subparsers, name: str, **kwargs) -> argparse.ArgumentParser:
+def add_intermixed_parser(subparsers, name: str, **kwargs) -> argparse.ArgumentParser:
+    """``subparsers.add_parser`` for a command whose KEY=VALUE words may follow options."""
     default_class = getattr(subparsers, "_parser_class", None)
     if default_class is not None:
         subparsers._parser_class = _IntermixedParser
@@ -62,7 +63,7 @@ def _add_parser(subparsers, name: str, **kwargs) -> argparse.ArgumentParser:
 
 
 def register(subparsers) -> None:
-    p = _add_parser(
+    p = add_intermixed_parser(
         subparsers,
         "train",
         help="train SAC on a task: GT dense/sparse reward, or RL-VLM-F's learned reward",
@@ -92,7 +93,7 @@ def register(subparsers) -> None:
                    "first (also RLVLMF_DISTRIBUTED=1); needs --out or --resume")
     p.set_defaults(func=_train)
 
-    e = _add_parser(
+    e = add_intermixed_parser(
         subparsers,
         "eval",
         help="evaluate a run: results, episode GIF, learning curve",
