@@ -139,3 +139,11 @@ def test_sweep_overrides_may_follow_the_options(capsys, tmp_path):
     sweep.write_text("tasks = ['cartpole']\nmethods = ['gt-dense']\nseeds = 1\n")
     _refused(capsys, ["sweep", str(sweep), "--out", str(tmp_path / "out"), "--list",
                       "sac.batch_size=0"], "sac.batch_size must be >= 1")
+
+
+def test_a_sweep_metric_typo_is_refused_before_anything_trains(capsys, tmp_path):
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text("tasks = ['cartpole']\nmethods = ['gt-dense']\nseeds = 1\n"
+                     "[metrics]\ncartpole = 'eval/nonexistent'\n")
+    _refused(capsys, ["sweep", str(sweep), "--list"], "eval/nonexistent",
+             "eval/return, eval/success_rate")

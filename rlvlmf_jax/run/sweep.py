@@ -197,6 +197,10 @@ def _resolve(raw: dict, path: Path, seeds: int | None, extra: dict[str, Any]) ->
     vlm = _table(raw, "vlm")
     cost = _table(raw, "cost")
     metrics = {t: str(_table(raw, "metrics", tasks).get(t, default_metric(t))) for t in tasks}
+    for task, metric in metrics.items():  # a typo would show only once everything trained
+        if metric not in EVAL_METRICS:
+            raise cfg.ConfigError(f"[metrics] {task} = {metric!r}: the table reads a final "
+                                  f"evaluation, one of {', '.join(EVAL_METRICS)}")
     bad = sorted(set(cost) - {"usd_per_call"})
     if bad:
         raise cfg.ConfigError(f"unknown [cost] key {bad[0]!r} (known: usd_per_call)")
@@ -225,6 +229,9 @@ def _resolve(raw: dict, path: Path, seeds: int | None, extra: dict[str, Any]) ->
             runs.append(RunSpec(task, name, config))
     return Sweep(str(raw.get("title", path.stem)), tasks, methods, seeds, tuple(runs), metrics,
                  float(cost.get("usd_per_call", 0.0)), str(path))
+
+
+EVAL_METRICS = ("eval/return", "eval/success_rate")  # what sac.rollout.evaluate returns
 
 
 def default_metric(task: str) -> str:
