@@ -386,12 +386,19 @@ def load(path: Path) -> RunConfig:
         config = from_dict(data)
     except (ConfigError, ValueError, TypeError) as err:
         raise ConfigError(f"{path}: {err}") from None
+    try:
+        check_task(config.task)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
+    return config
+
+
+def check_task(task: str) -> None:
+    """A one-line ConfigError unless ``task`` is registered."""
     from rlvlmf_jax import envs
 
-    if config.task not in envs.names():
-        raise ConfigError(f"{path}: unknown task {config.task!r}; known tasks: "
-                          f"{', '.join(envs.names())}")
-    return config
+    if task not in envs.names():
+        raise ConfigError(f"unknown task {task!r}; known tasks: {', '.join(envs.names())}")
 
 
 def diff(a: RunConfig, b: RunConfig, prefix: str = "") -> list[str]:

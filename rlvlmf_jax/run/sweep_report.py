@@ -41,9 +41,12 @@ def read_record(path: Path) -> dict[str, Any]:
         sweep = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ConfigError(f"{path} is not a readable sweep record: {err}") from None
-    missing = [k for k in _RECORD_KEYS if not isinstance(sweep, dict) or k not in sweep]
+    if not isinstance(sweep, dict):
+        raise ConfigError(f"{path} is not a sweep record (not a JSON object)")
+    missing = [k for k in _RECORD_KEYS if k not in sweep]
     if missing or not isinstance(sweep["runs"], list):
-        raise ConfigError(f"{path} is not a sweep record (no {missing[0] if missing else 'runs list'})")
+        what = missing[0] if missing else "runs list"
+        raise ConfigError(f"{path} is not a sweep record (no {what})")
     return sweep
 
 

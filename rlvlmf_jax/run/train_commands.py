@@ -148,8 +148,8 @@ def _config_from_args(args, task: str | None, words: list[str], base: cfg.RunCon
     else:
         _check_restated(base, task, args.reward, args.config)
         config = cfg.validated(cfg.apply(base, overrides))
-    labeller = [flag for flag, key, _ in (("--oracle", "oracle", None), *_VLM_FLAGS)
-                if getattr(args, key, None) is not None]
+    flags = [("--oracle", "oracle")] + [(flag, key) for flag, key, _ in _VLM_FLAGS]
+    labeller = [flag for flag, key in flags if getattr(args, key, None) is not None]
     if labeller and config.reward != "learned":
         raise cfg.ConfigError(f"{', '.join(labeller)} choose who labels the pairs of "
                               f"--reward learned; this run's reward is {config.reward}")
@@ -196,7 +196,7 @@ def _train(args) -> int:
         else:
             if task is None:
                 raise cfg.ConfigError("missing TASK (or --resume RUN_DIR)")
-            _check_task(task)
+            cfg.check_task(task)
             config = _config_from_args(args, task, words, None)
             stamp = time.strftime("%Y%m%d-%H%M%S")
             run_dir = Path(args.out or f"runs/{task}-{config.reward}-{stamp}")
@@ -262,13 +262,6 @@ def enable_compile_cache() -> None:
     root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     jax.config.update("jax_compilation_cache_dir", str(root / "rlvlmf-jax" / "xla"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
-def _check_task(task: str) -> None:
-    from rlvlmf_jax import envs
-
-    if task not in envs.names():
-        raise cfg.ConfigError(f"unknown task {task!r}; known tasks: {', '.join(envs.names())}")
 
 
 def _check_eval_args(args, config: cfg.RunConfig) -> None:
