@@ -188,6 +188,10 @@ def test_unrolled_updates_compute_the_same_chunk(run):
         for key in ("critic/loss", "actor/loss", "alpha/value", "train/episode_return"):
             np.testing.assert_allclose(metrics[key], expected[key], rtol=1e-5, atol=1e-6,
                                        err_msg=key)
+        assert metrics.keys() == expected.keys()  # the norms too, from the last update
+        for key in ("critic/grad_norm", "actor/grad_norm"):  # NaN where nothing updated
+            assert np.array_equal(np.isnan(metrics[key]), np.isnan(expected[key])), key
+            assert np.all(np.nan_to_num(metrics[key], nan=1.0) > 0), key
     with pytest.raises(ValueError, match="update_unroll"):
         dataclasses.replace(TRAIN, update_unroll=0).validate()
 

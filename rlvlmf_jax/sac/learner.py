@@ -163,9 +163,15 @@ def _select(flag: jax.Array, new: Any, old: Any) -> Any:
     return jax.tree.map(lambda n, o: jnp.where(flag, n, o), new, old)
 
 
-def update(state: SACState, batch: Batch) -> tuple[SACState, dict[str, jax.Array]]:
+def update(state: SACState, batch: Batch, *, grad_norms: bool = True
+           ) -> tuple[SACState, dict[str, jax.Array]]:
     """One SAC gradient update. Pure; metrics are scalars named ``critic/...``,
-    ``actor/...``, ``alpha/...``."""
+    ``actor/...``, ``alpha/...``.
+
+    ``grad_norms=False`` leaves out ``critic/grad_norm`` and ``actor/grad_norm``: they
+    are a reduction kernel per parameter leaf, about 7% of a CartPole-sized update on
+    an H100 (``benchmarks/sac_update_ablation.py``), so the training chunk computes
+    them on one update of each iteration only."""
     cfg = state.config
     actor_tx, critic_tx, alpha_tx = optimizers(cfg)
     key, k_next, k_actor = jax.random.split(state.key, 3)
@@ -219,12 +225,12 @@ def update(state: SACState, batch: Batch) -> tuple[SACState, dict[str, jax.Array
     )
     metrics = {
         "critic/loss": c_loss,
-        "critic/grad_norm": _norm(c_grads),
         **c_aux,
         "actor/loss": a_loss,
-        "actor/grad_norm": _norm(a_grads),
         "actor/entropy": -jnp.mean(log_prob),
         "alpha/value": jnp.exp(log_alpha),
         "alpha/loss": t_loss,
     }
+    if grad_norms:
+        metrics.update({"critic/grad_norm": _norm(c_grads), "actor/grad_norm": _norm(a_grads)})
     return new_state, metrics

@@ -59,7 +59,8 @@ class TrainConfig:
     update_unroll: int = 1
     """Sequential updates of an iteration unrolled into straight-line code (1 = a
     loop). On a GPU each loop trip costs a device-to-host round trip of its
-    predicate; unrolling trades that for compile time."""
+    predicate; unrolling trades that for compile time. Unrolled, the gradient-norm
+    metrics come from each iteration's last update only."""
 
     @property
     def iterations_per_chunk(self) -> int:
@@ -306,16 +307,26 @@ class Trainer:
         return jax.vmap(self._seed_updates)(sac, buffer, key)
 
     def _seed_updates(self, sac: learner.SACState, buffer: ReplayBuffer, key: jax.Array):
+        """The iteration's updates in order. Unrolled, the gradient norms (a reduction
+        per parameter leaf) are measured on its last update only: the unrolled copies
+        are there anyway, and the norms cost ~7% of an update on a GPU. Rolled, every
+        update measures them, so that the program holds a single copy of ``update``."""
         batch_size = self.sac_config.batch_size
+        n = self.config.updates_per_iteration
+        unroll = min(self.config.update_unroll, n)
 
-        def one(sac, k):
+        def one(sac, k, grad_norms=unroll == 1):
             batch = replay.to_batch(replay.sample(buffer, k, batch_size))
-            return learner.update(sac, batch)
+            return learner.update(sac, batch, grad_norms=grad_norms)
 
-        keys = jax.random.split(key, self.config.updates_per_iteration)
-        unroll = min(self.config.update_unroll, self.config.updates_per_iteration)
-        sac, metrics = jax.lax.scan(one, sac, keys, unroll=unroll)
-        return sac, jax.tree.map(jnp.mean, metrics)
+        keys = jax.random.split(key, n)
+        if unroll == 1:
+            sac, metrics = jax.lax.scan(one, sac, keys)
+            return sac, jax.tree.map(jnp.mean, metrics)
+        sac, metrics = jax.lax.scan(one, sac, keys[:-1], unroll=unroll - 1)
+        sac, last = one(sac, keys[-1], grad_norms=True)
+        return sac, {k: (jnp.sum(metrics[k]) + v) / n if k in metrics else v
+                     for k, v in last.items()}
 
     def _no_updates(self, sac, buffer, key):
         shapes = jax.eval_shape(self._updates, sac, buffer, key)[1]
