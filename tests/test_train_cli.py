@@ -51,6 +51,37 @@ def test_eval_writes_results_gif_and_curve(run_dir, capsys):
     assert (run_dir / "eval" / "learning_curve.png").stat().st_size > 1000
 
 
+def test_a_damaged_metrics_log_is_said_not_drawn_silently(tmp_path, capsys):
+    """Lines that are not records are skipped and counted; a log with none left, or
+    none at all, is a problem `rlvlmf eval` reports (it used to draw empty axes)."""
+    from rlvlmf_jax.run import evaluate, logger
+
+    log, png = tmp_path / "metrics.jsonl", tmp_path / "curve.png"
+    log.write_bytes(b'{"step": 10, "eval/return": -5.0}\n[1, 2]\n\xff\xfe junk\n'
+                    b'{"step": "10"}\n\n{"step": 20, "eval/ret')
+    said = []
+    assert [r["step"] for r in logger.read(log, log=said.append)] == [10]
+    assert said == [f"{log}: skipped 4 line(s) that are not metric records (kept 1)"]
+    assert evaluate.plot_learning_curve(log, png) == [] and png.stat().st_size > 1000
+    assert "skipped 4 line(s)" in capsys.readouterr().err
+    log.write_text("not a record\n")
+    assert evaluate.plot_learning_curve(log, png) == [
+        f"the learning curve is empty: {log} holds no metric records"]
+    missing = tmp_path / "gone.jsonl"
+    assert evaluate.plot_learning_curve(missing, png) == [
+        f"no learning curve: {missing} does not exist"]
+
+
+def test_eval_of_a_run_whose_log_is_garbage_says_so(run_dir, tmp_path, capsys):
+    import shutil
+
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    (copy / "metrics.jsonl").write_text("garbage\n")
+    assert cli.main(["eval", str(copy), "--no-gif"]) == 1
+    assert "rlvlmf eval: the learning curve is empty" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [

@@ -100,13 +100,25 @@ class RenderError(RuntimeError):
     """The task could not draw its frames (e.g. no renderer for this task yet)."""
 
 
-def plot_learning_curve(metrics_path: Path, path: Path) -> None:
+def plot_learning_curve(metrics_path: Path, path: Path) -> list[str]:
+    """Draws the run's curves into ``path``; returns the problems: a missing log draws
+    nothing, an empty one an empty figure. Skipped lines (a killed run's torn last
+    line) are said on stderr by ``read`` and are no problem."""
+    if not metrics_path.is_file():
+        return [f"no learning curve: {metrics_path} does not exist"]
+    records = read(metrics_path)
+    _draw_curves(records, path)
+    if not records:
+        return [f"the learning curve is empty: {metrics_path} holds no metric records"]
+    return []
+
+
+def _draw_curves(records: list[dict], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records = read(metrics_path)
     panels = [
         ("eval/return", "eval return"),
         ("eval/success_rate", "eval success rate"),
@@ -142,8 +154,7 @@ def run_eval(
     out_dir.mkdir(exist_ok=True)
     results = evaluate_run(run_dir, episodes)
     (out_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    problems = []
-    plot_learning_curve(run_dir / "metrics.jsonl", out_dir / "learning_curve.png")
+    problems = plot_learning_curve(run_dir / "metrics.jsonl", out_dir / "learning_curve.png")
     if gif:
         try:
             frames, dt = episode_frames(run_dir, seed_index, gif_episodes, size)

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from rlvlmf_jax.errors import note
 from rlvlmf_jax.multihost import is_primary
 
 
@@ -92,15 +93,8 @@ def truncate(path: Path, step: int) -> None:
     last line)."""
     if not path.exists():
         return
-    kept = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if record.get("step", 0) <= step:
-            kept.append(line)
-    write_atomically(path, "".join(line + "\n" for line in kept))
+    records, _ = _parse(path)
+    write_atomically(path, "".join(json.dumps(r) + "\n" for r in records if r["step"] <= step))
 
 
 def write_atomically(path: Path, text: str) -> None:
@@ -117,15 +111,32 @@ def write_atomically(path: Path, text: str) -> None:
         raise
 
 
-def read(path: Path) -> list[dict[str, Any]]:
-    """All records of a ``metrics.jsonl``."""
-    out = []
-    for line in Path(path).read_text(encoding="utf-8").splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
+def read(path: Path, log=None) -> list[dict[str, Any]]:
+    """All records of a ``metrics.jsonl``. Lines that are not records (the torn last
+    line of a killed run, a file edited or damaged by hand) are skipped, and ``log``
+    (default: one line on stderr) says how many, so an empty curve is never silent."""
+    records, skipped = _parse(Path(path))
+    if skipped:
+        (log or note)(f"{path}: skipped {skipped} line(s) that are not metric records "
+                      f"(kept {len(records)})")
+    return records
+
+
+def _parse(path: Path) -> tuple[list[dict[str, Any]], int]:
+    """(the records: JSON objects with an integer ``step``, how many other lines)."""
+    records, skipped = [], 0
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        if not line.strip():
             continue
-    return out
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            record = None
+        if isinstance(record, dict) and type(record.get("step")) is int:
+            records.append(record)
+        else:
+            skipped += 1
+    return records, skipped
 
 
 class NullLogger:
