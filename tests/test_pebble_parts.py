@@ -224,7 +224,7 @@ def test_chunk_reward_is_intrinsic_until_the_critic_reset():
     from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram
     from rlvlmf_jax.sac.replay import Transition
 
-    program = PebbleProgram(_ShadeTask(), PebbleConfig(reference_size=16, ensemble=2), 100, 2)
+    program = PebbleProgram(_ShadeTask(), PebbleConfig(reference_size=16, ensemble=2), 100)
     params = program.reward_init(jax.random.PRNGKey(0))
     obs = jax.random.normal(jax.random.PRNGKey(1), (24, 3))
     params = params.replace(reference=obs[:16], reference_count=jnp.int32(16))
@@ -333,7 +333,7 @@ def test_refresh_relabels_every_stored_row_against_a_reference_from_all_of_them(
     from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram
 
     program = PebbleProgram(_ShadeTask(), PebbleConfig(reference_size=64, ensemble=2,
-                                                       relabel_chunk=128), 400, 2)
+                                                       relabel_chunk=128), 400)
     n = 300
     obs = jax.random.normal(jax.random.PRNGKey(1), (n, 3))
     seed = _shade_seed(program, obs)
@@ -361,7 +361,7 @@ def test_the_first_session_is_chosen_uniformly_whatever_the_query_method():
     def chosen(method, seed):
         program = PebbleProgram(_ShadeTask(), PebbleConfig(
             query_method=method, queries_per_session=8, ensemble=2, reward_batch=8,
-            oracle_image_size=8, image_size=48), 400, 2)
+            oracle_image_size=8, image_size=48), 400)
         seed = seed or _shade_seed(program, jnp.zeros((300, 3)))
         q = jax.jit(program._seed_queries)(seed, jax.random.key(5))
         return np.asarray(q.frames_0["shade"]), np.asarray(q.frames_1["shade"]), seed
@@ -412,7 +412,7 @@ def test_a_pipeline_restored_from_tallies_counts_the_whole_run():
     assert stats["labels/reason_refusal"] == 0.25
 
 
-def test_the_query_window_holds_the_last_episodes_whatever_num_envs():
+def test_the_query_window_holds_the_last_episodes_of_one_seed():
     """A seed's ring takes num_envs rows an iteration and num_envs episodes end every
     `horizon` iterations, so the last W episodes are the last W * horizon rows: more
     environments must not widen the window (it was W * horizon * num_envs)."""
@@ -422,5 +422,4 @@ def test_the_query_window_holds_the_last_episodes_whatever_num_envs():
 
     task = SimpleNamespace(horizon=100, vlm_image_size=64)
     config = PebbleConfig(window_episodes=7)
-    windows = {n: PebbleProgram(task, config, 100_000, n).window for n in (1, 4, 16)}
-    assert windows == {1: 700, 4: 700, 16: 700}
+    assert PebbleProgram(task, config, 100_000).window == 700  # rows of one seed's ring

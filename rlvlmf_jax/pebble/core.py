@@ -159,14 +159,13 @@ class QueryBatch(struct.PyTreeNode):
 class PebbleProgram:
     """The RL-VLM-F functions for one task and configuration (see the module doc)."""
 
-    def __init__(self, task: Any, config: PebbleConfig, buffer_capacity: int, num_envs: int):
+    def __init__(self, task: Any, config: PebbleConfig, buffer_capacity: int):
         config.validate()
         self.task, self.config = task, config
         self.capacity = buffer_capacity
         # A seed's ring takes num_envs rows an iteration, and num_envs episodes end every
         # `horizon` iterations: window_episodes episodes are window_episodes * horizon
-        # rows whatever num_envs (env_steps counts all of a seed's environments).
-        del num_envs
+        # rows whatever the number of environments.
         self.window = max(1, config.window_episodes * task.horizon)
         self.oracle_size = config.oracle_image_size or task.vlm_image_size
 

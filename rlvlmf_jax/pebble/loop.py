@@ -80,7 +80,7 @@ class RLVLMF:
         check_schedule(train, pebble)
         self.task, self.train_config, self.config = task, train, pebble
         program = ScoreProgram if pebble.feedback == "score" else PebbleProgram
-        self.program = program(task, pebble, train.buffer_capacity, train.num_envs)
+        self.program = program(task, pebble, train.buffer_capacity)
         self.trainer = Trainer(task, sac, train, self.program.chunk_reward,
                                self.program.reward_init)
         self.refresh = jax.jit(self.program.refresh_intrinsic, donate_argnums=0)
