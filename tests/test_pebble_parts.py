@@ -51,6 +51,9 @@ def test_running_mean_std_matches_numpy():
     everything = np.concatenate(batches)
     assert float(stats.mean) == pytest.approx(everything.mean(), rel=1e-4)
     assert float(stats.var) == pytest.approx(everything.var(), rel=1e-3)
+    masked = stats.update(jnp.asarray(batches[0]), jnp.zeros(7, bool))  # nothing valid
+    assert (float(masked.mean), float(masked.var), float(masked.count)) == (
+        float(stats.mean), float(stats.var), float(stats.count))
 
 
 def test_knn_distance_matches_brute_force():

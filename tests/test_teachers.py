@@ -31,6 +31,22 @@ def test_perfect_oracle_is_the_ground_truth(synthetic):
     assert isinstance(GTPreference(), Oracle)
 
 
+def test_exact_ties_are_a_fair_coin_not_the_first_image():
+    """Progress ties (a drawer not yet moved): the rational teacher and the simulated
+    VLM pick either image half the time. B-Pref's rule named the first every time."""
+    n = 20_000
+    same = np.zeros(n)
+    gt = GTPreference(seed=1).label(_pairs(same, same)).labels
+    assert set(np.unique(gt)) == {FIRST, SECOND}
+    assert abs(np.mean(gt == SECOND) - 0.5) < 0.02
+    vlm = SimulatedVLM(seed=1).label(_pairs(same, same)).labels
+    answered = vlm[vlm != NO_PREFERENCE]
+    assert abs(np.mean(answered == SECOND) - 0.5) < 0.02
+    # pairs without ties keep their labels and their random stream
+    pa, pb = np.array([0.1, 0.4]), np.array([0.3, 0.2])
+    np.testing.assert_array_equal(GTPreference().label(_pairs(pa, pb)).labels, [SECOND, FIRST])
+
+
 def test_stochastic_teacher_follows_bradley_terry(synthetic):
     pa, pb = synthetic
     beta = 5.0

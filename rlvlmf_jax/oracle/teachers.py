@@ -87,12 +87,19 @@ def noisy_preferences(
 
     As B-Pref's ``get_label``: skip and equal read the plain segment sums (skip when
     neither is above ``skip_threshold``); only the choice reads the myopic, discounted
-    sums (``gamma``)."""
+    sums (``gamma``). One departure: the rational teacher (``beta = inf``) picks an
+    exact tie by a fair coin, as the stochastic one does at any ``beta``, where B-Pref's
+    ``1 * (r0 < r1)`` always names the first segment. B-Pref's dense rewards almost
+    never tie; progress does (a drawer not yet moved), and "first" would be a label
+    about the order of the pair, not about the images."""
     plain_a, plain_b = segment_returns(progress_a), segment_returns(progress_b)
     ra, rb = segment_returns(progress_a, noise.gamma), segment_returns(progress_b, noise.gamma)
     n = ra.shape[0]
     if np.isinf(noise.beta):
         second = rb > ra
+        tie = rb == ra
+        if tie.any():  # only then a draw, so a run without ties keeps its random stream
+            second[tie] = rng.random(int(tie.sum())) < 0.5
     else:
         p_second = 1.0 / (1.0 + np.exp(-noise.beta * (rb - ra)))
         second = rng.random(n) < p_second
@@ -222,8 +229,16 @@ class SimulatedVLM(SeededTeacher):
         ra, rb = segment_returns(pa), segment_returns(pb)
         gap = np.clip(np.abs(rb - ra) / self.progress_range, 0.0, 1.0)
         n = gap.shape[0]
+        tie = rb == ra  # no true answer: a fair coin stands in for it (see noisy_preferences)
+
+        def draws(rng):
+            coin = rng.random(int(tie.sum())) < 0.5 if tie.any() else None
+            return rng.random(n), rng.random(n), coin
+
+        draw_right, draw_unsure, coin = self._draw(draws)
         truth = np.where(rb > ra, SECOND, FIRST).astype(np.int8)
-        draw_right, draw_unsure = self._draw(lambda rng: (rng.random(n), rng.random(n)))
+        if coin is not None:
+            truth[tie] = np.where(coin, SECOND, FIRST)
         right = draw_right < self.profile.correct(gap)
         labels = np.where(right, truth, 1 - truth).astype(np.int8)
         unsure = draw_unsure < self.profile.unsure(gap)

@@ -37,9 +37,10 @@ class RunningMeanStd(struct.PyTreeNode):
         """Adds the values of ``x`` (only where ``valid``, if given: static shapes)."""
         x = x.reshape(-1).astype(jnp.float32)
         valid = jnp.ones(x.shape, bool) if valid is None else valid.reshape(-1)
-        batch_count = jnp.maximum(valid.sum(), 1).astype(jnp.float32)
-        batch_mean = jnp.sum(jnp.where(valid, x, 0.0)) / batch_count
-        batch_var = jnp.sum(jnp.where(valid, (x - batch_mean) ** 2, 0.0)) / batch_count
+        batch_count = valid.sum().astype(jnp.float32)  # 0: nothing to add, self comes back
+        safe = jnp.maximum(batch_count, 1.0)
+        batch_mean = jnp.sum(jnp.where(valid, x, 0.0)) / safe
+        batch_var = jnp.sum(jnp.where(valid, (x - batch_mean) ** 2, 0.0)) / safe
         delta = batch_mean - self.mean
         total = self.count + batch_count
         mean = self.mean + delta * batch_count / total
