@@ -17,6 +17,7 @@ thing against the learner of ``rlvlmf_jax.sac.learner``:
   seed axis of size 1, as the training chunk runs one seed.
 
     python benchmarks/sac_update_ablation.py [--updates 2000] [--variants base all]
+    python benchmarks/sac_update_ablation.py --quick      # a CPU smoke run
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import time
 import jax
 import jax.numpy as jnp
 import optax
-from _timing import device_name
+from _timing import device_name, fill_defaults
 
 from rlvlmf_jax.sac import learner, losses
 from rlvlmf_jax.sac.config import SACConfig
@@ -180,14 +181,23 @@ def make_chunk(switches: dict, updates: int, batch_size: int):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--updates", type=int, default=2000)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--batch-size", type=int, default=1024)
-    parser.add_argument("--hidden", type=int, default=1024)
-    parser.add_argument("--dtype", default="bfloat16")
+    parser.add_argument("--updates", type=int, help="timed updates (default 2000; --quick 20)")
+    parser.add_argument("--repeats", type=int, help="timed calls, best kept (default 3; --quick 1)")
+    parser.add_argument("--batch-size", type=int, help="default 1024; --quick 32")
+    parser.add_argument("--hidden", type=int, help="layer width, two layers (default 1024; --quick 32)")
+    parser.add_argument("--dtype", choices=("float32", "bfloat16"),
+                        help="compute dtype (default bfloat16; --quick float32)")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--quick", action="store_true",
+                        help="tiny CPU smoke run: other defaults, what you pass still wins")
     parser.add_argument("--out")
     args = parser.parse_args()
+    fill_defaults(args, full={"updates": 2000, "repeats": 3, "batch_size": 1024, "hidden": 1024,
+                              "dtype": "bfloat16"},
+                  quick={"updates": 20, "repeats": 1, "batch_size": 32, "hidden": 32,
+                         "dtype": "float32"})
+    if args.updates < PER_ITERATION or args.updates % PER_ITERATION:
+        parser.error(f"--updates must be a positive multiple of {PER_ITERATION}")
     config = dataclasses.replace(
         SACConfig(), actor_hidden=(args.hidden,) * 2, critic_hidden=(args.hidden,) * 2,
         batch_size=args.batch_size, actor_lr=5e-4, critic_lr=5e-4,
