@@ -9,7 +9,9 @@ over seeds, and the same per seed.
 
 End-to-end mode (``--e2e``): a whole ``rlvlmf train`` run (the host loop with
 evaluation, logging and a final checkpoint) of ``--steps`` steps per seed, reporting
-wall time, compile time and the final deterministic evaluation.
+wall time, compile time and the final deterministic evaluation, and where the wall went:
+the chunks alone (``chunks_s``, and the env steps/s they make), the evaluations with
+their compile (``evals_s``), and the rest (``other_s``: start-up, the checkpoint).
 
 Examples::
 
@@ -40,6 +42,7 @@ import numpy as np
 from _timing import fill_defaults  # benchmarks/_timing.py
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop
+from rlvlmf_jax.run.logger import read
 from rlvlmf_jax.sac import Trainer, rollout
 
 
@@ -124,10 +127,18 @@ def run_e2e(args, base: cfg.RunConfig) -> list[dict]:
             t0 = time.perf_counter()
             result = loop.train(config, Path(tmp) / "run")
             wall = time.perf_counter() - t0
+            records = read(Path(tmp) / "run" / "metrics.jsonl")
+        # Where the wall went: the chunks alone, the evaluations (their first compile
+        # included), and the rest (start-up, the final checkpoint, the host loop).
+        chunks = sum(r.get("time/chunk_s") or 0.0 for r in records)
+        evals = sum(r.get("time/eval_s") or 0.0 for r in records)
         row = {"seeds": s, "steps_per_seed": config.steps, "num_envs": config.train.num_envs,
                "updates_per_step": config.train.updates_per_step, "wall_s": round(wall, 1),
-               "compile_s": round(result.compile_s, 1),
-               "env_steps_per_s_end_to_end": s * config.steps / wall}
+               "compile_s": round(result.compile_s, 1), "chunks_s": round(chunks, 1),
+               "evals_s": round(evals, 1),
+               "other_s": round(wall - result.compile_s - chunks - evals, 1),
+               "env_steps_per_s_end_to_end": s * config.steps / wall,
+               "env_steps_per_s_chunks": s * config.steps / max(chunks, 1e-9)}
         for key, values in result.final_eval.items():
             row[key] = [float(v) for v in np.asarray(values)]
             row[f"{key}/mean"] = float(np.mean(values))
@@ -156,7 +167,7 @@ def main(argv=None) -> int:
                    help="timed chunks per configuration (default: 3; --quick: 2)")
     p.add_argument("--e2e", action="store_true", help="whole training runs instead of the grid")
     p.add_argument("--steps", type=int,
-                   help="--e2e: env steps per seed (default: 1M; --quick: 4096)")
+                   help="--e2e: env steps per seed (default: 1M; --quick: 4000)")
     p.add_argument("--quick", action="store_true",
                    help="tiny CPU smoke run: other defaults, what you pass still wins")
     p.add_argument("--out", help="write JSON results here")
@@ -166,13 +177,13 @@ def main(argv=None) -> int:
     fill_defaults(args, full={"envs": "16,64,256", "utd": "1,0.25", "seeds": "1,16",
                               "chunk_steps": 4096, "chunks": 3, "steps": 1_000_000},
                   quick={"envs": "8", "utd": "0.5", "seeds": "1,2" if args.e2e else "1,4",
-                         "chunk_steps": 64, "chunks": 2, "steps": 4096})
+                         "chunk_steps": 64, "chunks": 2, "steps": 4000})
     overrides = cfg.parse_overrides(args.overrides)
     if args.quick:
         overrides = {"sac.actor_hidden": "64,64", "sac.critic_hidden": "64,64",
                      "sac.batch_size": 64, **overrides}
         if args.e2e:
-            overrides = {"train.chunk_steps": 1024, "eval.every": 0, **overrides}
+            overrides = {"train.chunk_steps": 1000, "eval.every": 0, **overrides}
     overrides.setdefault("log.progress", "false")
     if args.e2e:
         overrides["steps"] = args.steps
