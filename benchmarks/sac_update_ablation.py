@@ -37,27 +37,31 @@ from rlvlmf_jax.sac.config import SACConfig
 from rlvlmf_jax.sac.learner import Batch
 
 OBS, ACT, ROWS, PER_ITERATION = 4, 1, 100_000, 10
-VARIANTS = ("base", "no_norms", "presample", "static_target", "fused_actor", "all",
-            "vmap1", "no_norms_vmap1")
+# What each variant switches on or off against the learner as it is (``base``).
+_BASE = {"norms": True, "presample": False, "static_target": False, "fused_actor": False,
+         "vmap": False}
+_CHANGES = {
+    "base": {},
+    "no_norms": {"norms": False},
+    "presample": {"presample": True},
+    "static_target": {"static_target": True},
+    "fused_actor": {"fused_actor": True},
+    "all": {"norms": False, "presample": True, "static_target": True, "fused_actor": True},
+    "vmap1": {"vmap": True},
+    "no_norms_vmap1": {"norms": False, "vmap": True},
+}
+VARIANTS = tuple(_CHANGES)
 
 
 def _switches(name: str) -> dict:
-    if name.endswith("vmap1"):
-        return dict(_switches(name.removesuffix("_vmap1") if name != "vmap1" else "base"),
-                    vmap=True)
-    every = {"norms": False, "presample": True, "static_target": True, "fused_actor": True,
-             "vmap": False}
-    if name == "all":
-        return every
-    none = {"norms": True, "presample": False, "static_target": False, "fused_actor": False,
-            "vmap": False}
-    if name == "no_norms":
-        return dict(none, norms=False)
-    return dict(none, **({name: True} if name in none else {}))
+    return {**_BASE, **_CHANGES[name]}
 
 
 def update(state, batch, *, norms: bool, do_target, fused_actor: bool):
-    """``learner.update`` (actor every update, as the CartPole preset) with the switches."""
+    """``learner.update`` itself where the update is unchanged; otherwise a rewrite of it
+    (actor every update, as the CartPole preset) with the switches."""
+    if do_target is None and not fused_actor:
+        return learner.update(state, batch, grad_norms=norms)
     cfg = state.config
     actor_tx, critic_tx, alpha_tx = learner.optimizers(cfg)
     key, k_next, k_actor = jax.random.split(state.key, 3)
@@ -108,7 +112,7 @@ def update(state, batch, *, norms: bool, do_target, fused_actor: bool):
     t_updates, alpha_opt_state = alpha_tx.update(t_grad, state.alpha_opt_state)
     log_alpha = optax.apply_updates(state.log_alpha, t_updates)
 
-    if do_target is None:
+    if do_target is None:  # fused_actor alone: the learner's schedule
         tau = jnp.where(state.step % cfg.target_update_period == 0, cfg.tau, 0.0)
         target = learner.polyak(state.target_critic_params, critic_params, tau)
     elif do_target:

@@ -96,10 +96,7 @@ def noisy_preferences(
     ra, rb = segment_returns(progress_a, noise.gamma), segment_returns(progress_b, noise.gamma)
     n = ra.shape[0]
     if np.isinf(noise.beta):
-        second = rb > ra
-        tie = rb == ra
-        if tie.any():  # only then a draw, so a run without ties keeps its random stream
-            second[tie] = rng.random(int(tie.sum())) < 0.5
+        second = _prefers_second(ra, rb, rng)
     else:
         p_second = 1.0 / (1.0 + np.exp(-noise.beta * (rb - ra)))
         second = rng.random(n) < p_second
@@ -112,6 +109,16 @@ def noisy_preferences(
     skip = np.maximum(plain_a, plain_b) <= noise.skip_threshold
     labels[skip], reasons[skip] = NO_PREFERENCE, Reason.SKIP
     return labels, tuple(reasons)
+
+
+def _prefers_second(ra: np.ndarray, rb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``[N]`` bool: the second segment has the larger return; an exact tie is a fair
+    coin, drawn only when there is one, so a stream without ties stays as it was."""
+    second = rb > ra
+    tie = rb == ra
+    if tie.any():
+        second[tie] = rng.random(int(tie.sum())) < 0.5
+    return second
 
 
 def _require_progress(pairs: PairBatch, who: str) -> tuple[np.ndarray, np.ndarray]:
@@ -229,16 +236,9 @@ class SimulatedVLM(SeededTeacher):
         ra, rb = segment_returns(pa), segment_returns(pb)
         gap = np.clip(np.abs(rb - ra) / self.progress_range, 0.0, 1.0)
         n = gap.shape[0]
-        tie = rb == ra  # no true answer: a fair coin stands in for it (see noisy_preferences)
-
-        def draws(rng):
-            coin = rng.random(int(tie.sum())) < 0.5 if tie.any() else None
-            return rng.random(n), rng.random(n), coin
-
-        draw_right, draw_unsure, coin = self._draw(draws)
-        truth = np.where(rb > ra, SECOND, FIRST).astype(np.int8)
-        if coin is not None:
-            truth[tie] = np.where(coin, SECOND, FIRST)
+        second, draw_right, draw_unsure = self._draw(  # a tie's "truth" is a fair coin
+            lambda rng: (_prefers_second(ra, rb, rng), rng.random(n), rng.random(n)))
+        truth = np.where(second, SECOND, FIRST).astype(np.int8)
         right = draw_right < self.profile.correct(gap)
         labels = np.where(right, truth, 1 - truth).astype(np.int8)
         unsure = draw_unsure < self.profile.unsure(gap)

@@ -111,14 +111,14 @@ def write_atomically(path: Path, text: str) -> None:
         raise
 
 
-def read(path: Path, log=None) -> list[dict[str, Any]]:
+def read(path: Path, log=note) -> list[dict[str, Any]]:
     """All records of a ``metrics.jsonl``. Lines that are not records (the torn last
     line of a killed run, a file edited or damaged by hand) are skipped, and ``log``
     (default: one line on stderr) says how many, so an empty curve is never silent."""
     records, skipped = _parse(Path(path))
     if skipped:
-        (log or note)(f"{path}: skipped {skipped} line(s) that are not metric records "
-                      f"(kept {len(records)})")
+        log(f"{path}: skipped {skipped} line(s) that are not metric records "
+            f"(kept {len(records)})")
     return records
 
 

@@ -315,16 +315,17 @@ class Trainer:
         n = self.config.updates_per_iteration
         unroll = min(self.config.update_unroll, n)
 
-        def one(sac, k, grad_norms=unroll == 1):
+        def one(sac, k, grad_norms):
             batch = replay.to_batch(replay.sample(buffer, k, batch_size))
             return learner.update(sac, batch, grad_norms=grad_norms)
 
         keys = jax.random.split(key, n)
         if unroll == 1:
-            sac, metrics = jax.lax.scan(one, sac, keys)
+            sac, metrics = jax.lax.scan(lambda s, k: one(s, k, True), sac, keys)
             return sac, jax.tree.map(jnp.mean, metrics)
-        sac, metrics = jax.lax.scan(one, sac, keys[:-1], unroll=unroll - 1)
-        sac, last = one(sac, keys[-1], grad_norms=True)
+        sac, metrics = jax.lax.scan(lambda s, k: one(s, k, False), sac, keys[:-1],
+                                    unroll=unroll - 1)
+        sac, last = one(sac, keys[-1], True)
         return sac, {k: (jnp.sum(metrics[k]) + v) / n if k in metrics else v
                      for k, v in last.items()}
 
