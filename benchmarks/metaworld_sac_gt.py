@@ -42,7 +42,10 @@ def curve(run_dir: Path) -> dict:
     path = run_dir / "metrics.jsonl"
     rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
     evals = [{"step": r["step"], "success_rate": r["eval/success_rate"],
-              "return": r.get("eval/return")} for r in rows if "eval/success_rate" in r]
+              "return": r.get("eval/return"),
+              **({"success_per_seed": r["eval/success_rate/per_seed"]}
+                 if "eval/success_rate/per_seed" in r else {})}
+             for r in rows if "eval/success_rate" in r]
     speed = [r["time/env_steps_per_s"] for r in rows if "time/env_steps_per_s" in r]
     summary = run_dir / "summary.json"
     return {"evals": evals, "env_steps_per_s_last": speed[-1] if speed else None,
@@ -69,7 +72,13 @@ def plot(results: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, len(results), figsize=(4 * len(results), 3), squeeze=False)
     for ax, (task, r) in zip(axes[0], results.items()):
         steps = [e["step"] for e in r["evals"]]
-        ax.plot(steps, [e["success_rate"] for e in r["evals"]], marker="o")
+        ax.plot(steps, [e["success_rate"] for e in r["evals"]], marker="o",
+                label="mean over seeds")
+        per_seed = [e.get("success_per_seed") for e in r["evals"]]
+        if per_seed and all(per_seed):
+            for i, seed in enumerate(zip(*per_seed)):
+                ax.plot(steps, seed, lw=0.8, alpha=0.6, label=f"seed {i}")
+            ax.legend(fontsize=7)
         ax.axhline(0.8, color="grey", ls="--", lw=1)
         ax.set(title=f"{task} ({r['wall_s']:.0f} s)", xlabel="env steps",
                ylabel="eval success rate", ylim=(-0.05, 1.05))

@@ -10,8 +10,10 @@ The paper starts the gripper close to the object; here the hand starts 0.1 m beh
 ball, its claw tips at the ball's centre height, ready to push it. The ball touches the
 claws' flat box pads (MetaWorld's pad size), not the capsules the other tasks use: a
 capsule deflects a pushed ball sideways. The goal is a mocap body so each environment
-of a batch can place it anywhere without a batched model. The object quaternion in the
-observation is scipy's (x, y, z, w), as MetaWorld's soccer observation.
+of a batch can place it anywhere without a batched model; a third, geomless mocap body
+keeps the episode's starting ball position for the reward's margins. The object
+quaternion in the observation is scipy's (x, y, z, w), as MetaWorld's soccer
+observation.
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ class Soccer(sawyer.SawyerTask):
         super().__init__("soccer", randomize=randomize, goal_observable=goal_observable)
         self._ball = self.mj_model.body("soccer_ball").id
         self._qadr = int(self.mj_model.jnt_qposadr[self.mj_model.joint("ball").id])
+        self._goal_mocap = int(self.mj_model.body("goal_whole").mocapid[0])
+        self._start_mocap = int(self.mj_model.body("ball_start").mocapid[0])
 
     def ball_pos(self, data: mjx.Data) -> jax.Array:
         return data.xpos[self._ball]
@@ -63,7 +67,7 @@ class Soccer(sawyer.SawyerTask):
             goal = goal.at[:2].set(goal_xy)
         a = self._qadr
         qpos = qpos.at[a : a + 3].set(ball).at[a + 3 : a + 7].set(jnp.array([1.0, 0, 0, 0]))
-        return qpos, mocap_pos.at[1].set(goal)
+        return qpos, mocap_pos.at[self._goal_mocap].set(goal).at[self._start_mocap].set(ball)
 
     def _object_pose(self, data):
         w, x, y, z = data.xquat[self._ball]
@@ -71,7 +75,11 @@ class Soccer(sawyer.SawyerTask):
         return self.ball_pos(data), quat
 
     def _goal(self, data):
-        return data.mocap_pos[1]
+        return data.mocap_pos[self._goal_mocap]
+
+    def ball_start(self, data: mjx.Data) -> jax.Array:
+        """Where the episode's ball started (set at reset, never moved)."""
+        return data.mocap_pos[self._start_mocap]
 
     def _progress(self, data):
         return -jnp.linalg.norm(self.ball_pos(data) - self._goal(data))
@@ -83,19 +91,23 @@ class Soccer(sawyer.SawyerTask):
         """MetaWorld v2's soccer reward shape in [0, 10]: 3 x reach + 6.5 x in-place,
         10 on success. In-place uses MetaWorld's x-weighted distance, and MetaWorld's
         penalty for a ball past the goal line beside the mouth (pushed along the outside
-        of a side net). The margins are the nominal start distances: MetaWorld's in-place
-        margin is the distance the ball has moved so far, which pays nothing for the
-        first push and needs the episode's start in the state."""
+        of a side net). Both margins are the episode's starting distances (ball to goal,
+        claw tips to ball), as MetaWorld's push tasks and its caging term set theirs, so
+        every layout starts with the same shaping: a ball 0.2 m off the goal's line is
+        0.6 m away in the x-weighted distance, where a fixed 0.3 m margin is nearly flat.
+        (MetaWorld's soccer code takes the in-place margin from the distance the ball has
+        moved so far, which pays nothing for the first push.)"""
         del action
-        ball, goal = self.ball_pos(data), self._goal(data)
+        ball, goal, start = self.ball_pos(data), self._goal(data), self.ball_start(data)
         scale = jnp.array([3.0, 1.0, 1.0])
         to_goal = jnp.linalg.norm((ball - goal) * scale)
-        in_place = sawyer.tolerance(to_goal, SUCCESS_RADIUS, margin=0.3)
+        start_to_goal = jnp.linalg.norm((start - goal) * scale)
+        in_place = sawyer.tolerance(to_goal, SUCCESS_RADIUS, margin=start_to_goal)
         goal_line = goal[1] - GOAL_DEPTH
         beside = (ball[1] > goal_line) & (jnp.abs(ball[0] - goal[0]) > MOUTH_HALF_WIDTH)
         penalty = 2.0 * (ball[1] - goal_line) / (1.0 - goal_line)
         in_place = jnp.where(beside, jnp.clip(in_place - penalty, 0.0, 1.0), in_place)
-        reach_margin = jnp.linalg.norm(jnp.asarray(BALL_INIT) - self.init_tcp)
+        reach_margin = jnp.linalg.norm(start - self.init_tcp)
         reach = sawyer.tolerance(jnp.linalg.norm(self.tcp(data) - ball), 0.02, reach_margin)
         reward = 3.0 * reach + 6.5 * in_place
         return jnp.where(to_goal < SUCCESS_RADIUS, 10.0, reward)

@@ -1,5 +1,6 @@
 """Soccer's contact and reward against independent references: the C MuJoCo for the
-push, and numpy with MetaWorld v2's formulas (our margins) for the dense reward."""
+push, and numpy with MetaWorld v2's formulas (margins from the episode's start) for the
+dense reward."""
 
 from __future__ import annotations
 
@@ -51,49 +52,56 @@ def _tolerance(x, upper, margin):
     return 1.0 / ((d * np.sqrt(9.0)) ** 2 + 1.0)
 
 
-REACH_MARGIN = np.linalg.norm(np.array([0.0, 0.6, 0.026]) - [0.0, 0.5, 0.025])  # ball - tcp
+INIT_TCP = np.array([0.0, 0.5, 0.025])  # the hand's start, claw tips 4.5 cm below it
 
 
-def _reference_reward(tcp, ball, goal) -> float:
-    """MetaWorld v2's soccer reward in numpy, with our fixed margins."""
+def _reference_reward(tcp, ball, goal, start) -> float:
+    """MetaWorld v2's soccer reward in numpy, its margins the episode's starting
+    distances (ball ``start`` to goal, claw tips to the ball)."""
     to_goal = np.linalg.norm((ball - goal) * [3.0, 1.0, 1.0])
-    in_place = _tolerance(to_goal, 0.07, 0.3)
+    in_place = _tolerance(to_goal, 0.07, np.linalg.norm((start - goal) * [3.0, 1.0, 1.0]))
     goal_line = goal[1] - 0.1
     if ball[1] > goal_line and abs(ball[0] - goal[0]) > 0.1:
         in_place = np.clip(in_place - 2 * (ball[1] - goal_line) / (1 - goal_line), 0.0, 1.0)
-    reach = _tolerance(np.linalg.norm(tcp - ball), 0.02, REACH_MARGIN)
+    reach = _tolerance(np.linalg.norm(tcp - ball), 0.02, np.linalg.norm(start - INIT_TCP))
     return 10.0 if to_goal < 0.07 else 3.0 * reach + 6.5 * in_place
 
 
-PLACEMENTS = {  # ball xy, goal xy, hand xyz
-    "start": ((0.0, 0.6), (0.0, 0.9), (0.0, 0.5, 0.07)),
-    "at the ball": ((0.05, 0.65), (0.0, 0.85), (0.05, 0.65, 0.071)),
-    "in the mouth": ((0.02, 0.77), (0.0, 0.85), (0.0, 0.5, 0.07)),
-    "scored": ((0.0, 0.84), (0.0, 0.85), (0.0, 0.5, 0.07)),
-    "beside the net, past the line": ((0.13, 0.83), (0.0, 0.85), (0.13, 0.83, 0.07)),
-    "beside the net, before the line": ((0.13, 0.72), (0.0, 0.85), (0.0, 0.5, 0.07)),
+PLACEMENTS = {  # ball xy, goal xy, hand xyz, the episode's starting ball xy
+    "start": ((0.0, 0.6), (0.0, 0.9), (0.0, 0.5, 0.07), (0.0, 0.6)),
+    "at the ball": ((0.05, 0.65), (0.0, 0.85), (0.05, 0.65, 0.071), (0.08, 0.62)),
+    "in the mouth": ((0.02, 0.77), (0.0, 0.85), (0.0, 0.5, 0.07), (-0.1, 0.7)),
+    "scored": ((0.0, 0.84), (0.0, 0.85), (0.0, 0.5, 0.07), (0.1, 0.6)),
+    "beside the net, past the line": ((0.13, 0.83), (0.0, 0.85), (0.13, 0.83, 0.07),
+                                      (0.1, 0.65)),
+    "beside the net, before the line": ((0.13, 0.72), (0.0, 0.85), (0.0, 0.5, 0.07),
+                                        (0.05, 0.6)),
 }
 
 
 @pytest.mark.parametrize("where", PLACEMENTS)
 def test_dense_reward_matches_metaworlds_formula(task, where):
-    ball_xy, goal_xy, hand = PLACEMENTS[where]
+    ball_xy, goal_xy, hand, start_xy = PLACEMENTS[where]
     m = task.mj_model
     d = mujoco.MjData(m)
     a = m.jnt_qposadr[m.joint("ball").id]
     d.qpos[:3] = hand
     d.qpos[a:a + 7] = [*ball_xy, 0.026, 1.0, 0.0, 0.0, 0.0]
-    d.mocap_pos[0], d.mocap_pos[1] = hand, [*goal_xy, 0.0]
+    start = np.array([*start_xy, 0.026])
+    for body, pos in (("mocap", hand), ("goal_whole", [*goal_xy, 0.0]), ("ball_start", start)):
+        d.mocap_pos[m.body(body).mocapid[0]] = pos
     mujoco.mj_forward(m, d)
     tcp = 0.5 * (d.site("rightEndEffector").xpos + d.site("leftEndEffector").xpos)
-    expected = _reference_reward(tcp, d.body("soccer_ball").xpos, d.body("goal_whole").xpos)
+    expected = _reference_reward(tcp, d.body("soccer_ball").xpos, d.body("goal_whole").xpos,
+                                 start)
 
     data = kinematics(task.mjx_model, _mjx_data(task, d))
     got = float(jax.jit(task._reward)(data, jnp.zeros(4)))
     assert got == pytest.approx(expected, abs=2e-5)
     if where == "beside the net, past the line":
-        # in-place would be ~0.09 without MetaWorld's penalty; the penalty empties it
-        reach = _tolerance(np.linalg.norm(tcp - d.body("soccer_ball").xpos), 0.02, REACH_MARGIN)
+        # in-place would be ~0.12 without MetaWorld's penalty; the penalty empties it
+        reach = _tolerance(np.linalg.norm(tcp - d.body("soccer_ball").xpos), 0.02,
+                           np.linalg.norm(start - INIT_TCP))
         assert got == pytest.approx(3.0 * reach, abs=2e-5)
 
 
@@ -101,3 +109,19 @@ def _mjx_data(task, d):
     data = mjx.make_data(task.mjx_model)
     return data.replace(qpos=jnp.asarray(d.qpos, data.qpos.dtype),
                         mocap_pos=jnp.asarray(d.mocap_pos, data.mocap_pos.dtype))
+
+
+def test_reset_keeps_the_starting_ball_for_the_margins():
+    """Each randomised reset puts the episode's ball start on the geomless marker the
+    reward's margins read; the fixed start is MetaWorld's nominal ball."""
+    randomized = envs.make("soccer", randomize=True)
+    states = jax.jit(jax.vmap(randomized.reset))(jax.random.split(jax.random.key(0), 8))
+    d = states.pipeline_state
+    starts = np.asarray(jax.vmap(randomized.ball_start)(d))
+    np.testing.assert_allclose(starts, np.asarray(jax.vmap(randomized.ball_pos)(d)), atol=1e-6)
+    assert np.ptp(starts[:, 0]) > 0.05 and np.all(np.abs(starts[:, 0]) <= 0.1)
+    fixed = jax.jit(envs.make("soccer").reset)(jax.random.key(0)).pipeline_state
+    np.testing.assert_allclose(np.asarray(fixed.mocap_pos[2]), [0.0, 0.6, 0.026], atol=1e-7)
+    m = randomized.mj_model
+    start = m.body("ball_start").id
+    assert not np.any(m.geom_bodyid == start)  # nothing collides with it or draws it

@@ -6,6 +6,9 @@
      The ball's joint damping (3e-4) stands in for rolling resistance: a ball rolling on
      a plane without it never stops, and a flick from random actions would roll it home
      (it stops within about 0.13 s here).
+     The episode's starting ball position is kept on a third mocap body, ball_start, with
+     no geoms (nothing collides with it or draws it): the dense reward's margins are
+     distances from the episode's start, so they must travel in mjx.Data.
      Contacts: ball-table, ball-claws (their flat box pads), ball-goal walls, nothing else. -->
 <mujoco model="soccer">
   <include file="sawyer_gripper.xml"/>
@@ -30,6 +33,7 @@
       <geom name="post_right" type="capsule" fromto="0.105 -0.1 0 0.105 -0.1 0.085" size="0.006" material="frame"/>
       <geom name="crossbar" type="capsule" fromto="-0.105 -0.1 0.085 0.105 -0.1 0.085" size="0.006" material="frame"/>
     </body>
+    <body name="ball_start" mocap="true" pos="0 0.6 0.026"/>
   </worldbody>
   <contact>
     <pair geom1="ball" geom2="table" condim="3"/>
