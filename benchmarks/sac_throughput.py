@@ -8,10 +8,11 @@ per configuration: compile seconds, environment steps/s and gradient updates/s s
 over seeds, and the same per seed.
 
 End-to-end mode (``--e2e``): a whole ``rlvlmf train`` run (the host loop with
-evaluation, logging and a final checkpoint) of ``--steps`` steps per seed, reporting
+evaluation, logging and checkpoints) of ``--steps`` steps per seed, reporting
 wall time, compile time and the final deterministic evaluation, and where the wall went:
 the chunks alone (``chunks_s``, and the env steps/s they make), the evaluations with
-their compile (``evals_s``), and the rest (``other_s``: start-up, the checkpoint).
+their compile (``evals_s``), and the rest (``other_s``: start-up, checkpoints, the host loop
+between chunks).
 
 Examples::
 
@@ -129,7 +130,7 @@ def run_e2e(args, base: cfg.RunConfig) -> list[dict]:
             wall = time.perf_counter() - t0
             records = read(Path(tmp) / "run" / "metrics.jsonl")
         # Where the wall went: the chunks alone, the evaluations (their first compile
-        # included), and the rest (start-up, the final checkpoint, the host loop).
+        # included), and the rest (start-up, checkpoints, the host loop between chunks).
         chunks = sum(r.get("time/chunk_s") or 0.0 for r in records)
         evals = sum(r.get("time/eval_s") or 0.0 for r in records)
         row = {"seeds": s, "steps_per_seed": config.steps, "num_envs": config.train.num_envs,

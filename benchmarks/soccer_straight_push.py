@@ -49,8 +49,10 @@ def straight_push(m: mujoco.MjModel, ball_xy, goal_xy, steps: int = 500) -> bool
     goal = np.array([*goal_xy, 0.0])
     for _ in range(steps):
         dx = ball_xy[0] - d.mocap_pos[mocap][0]
-        action = np.array([np.clip(dx * 100, -1, 1), 0.0, 0.0]) if abs(dx) > 1e-3 \
-            else np.array([0.0, 1.0, 0.0])
+        if abs(dx) > 1e-3:  # line up with the ball first, then push along +y
+            action = np.array([np.clip(dx / sawyer.ACTION_SCALE, -1.0, 1.0), 0.0, 0.0])
+        else:
+            action = np.array([0.0, 1.0, 0.0])
         target = d.mocap_pos[mocap] + action * sawyer.ACTION_SCALE
         d.mocap_pos[mocap] = np.clip(target, sawyer.HAND_LOW, sawyer.HAND_HIGH)
         d.ctrl[:] = [-1.0, 1.0]  # claws open
