@@ -24,6 +24,12 @@ import rlvlmf_jax._xla_flags  # sets the library's XLA flags; no backend started
 # the switch is the tests' alone. A user's own setting in XLA_FLAGS wins; child
 # processes started by tests inherit it.
 rlvlmf_jax._xla_flags.add_unless_set("--xla_cpu_use_fusion_emitters=false")
+# XLA's backend (LLVM) optimisation level 1 instead of the default 2, for the same
+# reason: XLA compiling took ~60% of the suite's CPU time (2026-12-23, jax.monitoring
+# over every test). At level 1 the VLM-Score run test took 64 s instead of 104 s and
+# the execution-heavy MetaWorld and cloth modules 145 s instead of 137 s (2-core
+# machine, one process, empty cache). Values differ from level 2 in the last bits.
+rlvlmf_jax._xla_flags.add_unless_set("--xla_backend_optimization_level=1")
 
 _CACHE = os.environ.get("RLVLMF_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "rlvlmf-jax-test-cache"))
 jax.config.update("jax_compilation_cache_dir", _CACHE)
