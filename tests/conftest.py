@@ -25,10 +25,11 @@ import rlvlmf_jax._xla_flags  # sets the library's XLA flags; no backend started
 # processes started by tests inherit it.
 rlvlmf_jax._xla_flags.add_unless_set("--xla_cpu_use_fusion_emitters=false")
 # XLA's backend (LLVM) optimisation level 1 instead of the default 2, for the same
-# reason: XLA compiling took ~60% of the suite's CPU time (2026-12-23, jax.monitoring
-# over every test). At level 1 the VLM-Score run test took 64 s instead of 104 s and
-# the execution-heavy MetaWorld and cloth modules 145 s instead of 137 s (2-core
-# machine, one process, empty cache). Values differ from level 2 in the last bits.
+# reason: summed over every test, jax.monitoring counted 1,149 s in XLA's backend
+# compile of the 2,140 s the tests took (2026-12-23). At level 1 the VLM-Score run
+# test took 64 s instead of 104 s and the execution-heavy MetaWorld and cloth modules
+# 145 s instead of 137 s (2-core machine, one process, empty cache); the suite 16 min
+# 34 s -> 14 min 1 s. Values differ from level 2 in the last bits.
 rlvlmf_jax._xla_flags.add_unless_set("--xla_backend_optimization_level=1")
 
 _CACHE = os.environ.get("RLVLMF_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "rlvlmf-jax-test-cache"))
@@ -96,6 +97,8 @@ def tiny_overrides() -> dict:
 # learning (the full suite at level 0: those two 321 s -> 234 s and 324 s -> 234 s, but
 # the RL-VLM-F learning test 250 s -> 800 s; 2-core machine, 2026-12-17). The level is
 # fixed when a process starts XLA, so those tests run their programs in a child process.
+# The flag comes after the tests' level 1 in the child's XLA_FLAGS, and XLA takes the
+# last. (The tiny sweep alone at level 1: 207 s, against 180-222 s at 0, 2026-12-23.)
 PLUMBING_XLA_FLAGS = "--xla_backend_optimization_level=0"
 
 
