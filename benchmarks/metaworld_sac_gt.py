@@ -43,8 +43,7 @@ def curve(run_dir: Path) -> dict:
     rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
     evals = [{"step": r["step"], "success_rate": r["eval/success_rate"],
               "return": r.get("eval/return"),
-              **({"success_per_seed": r["eval/success_rate/per_seed"]}
-                 if "eval/success_rate/per_seed" in r else {})}
+              "success_per_seed": r.get("eval/success_rate/per_seed")}
              for r in rows if "eval/success_rate" in r]
     speed = [r["time/env_steps_per_s"] for r in rows if "time/env_steps_per_s" in r]
     summary = run_dir / "summary.json"

@@ -120,8 +120,10 @@ def test_reset_keeps_the_starting_ball_for_the_margins():
     starts = np.asarray(jax.vmap(randomized.ball_start)(d))
     np.testing.assert_allclose(starts, np.asarray(jax.vmap(randomized.ball_pos)(d)), atol=1e-6)
     assert np.ptp(starts[:, 0]) > 0.05 and np.all(np.abs(starts[:, 0]) <= 0.1)
-    fixed = jax.jit(envs.make("soccer").reset)(jax.random.key(0)).pipeline_state
-    np.testing.assert_allclose(np.asarray(fixed.mocap_pos[2]), [0.0, 0.6, 0.026], atol=1e-7)
+    fixed_task = envs.make("soccer")
+    fixed = jax.jit(fixed_task.reset)(jax.random.key(0)).pipeline_state
+    np.testing.assert_allclose(np.asarray(fixed_task.ball_start(fixed)), [0.0, 0.6, 0.026],
+                               atol=1e-7)
     m = randomized.mj_model
     start = m.body("ball_start").id
     assert not np.any(m.geom_bodyid == start)  # nothing collides with it or draws it
