@@ -12,6 +12,7 @@ from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop
 from rlvlmf_jax.run.checkpoint import Checkpointer, CheckpointMismatch
 from rlvlmf_jax.sac import probes
+from rlvlmf_jax.sac.training import Trainer
 
 probes.register()
 
@@ -67,6 +68,26 @@ def test_stopped_and_resumed_run_equals_uninterrupted(uninterrupted, tmp_path):
     assert _train_records(run_dir) == _train_records(uninterrupted.run_dir)
     for key in ("eval/return", "eval/success_rate"):
         np.testing.assert_array_equal(uninterrupted.final_eval[key], resumed.final_eval[key])
+
+
+def test_the_next_chunk_is_queued_before_a_plain_boundary_is_read(tmp_path, monkeypatch):
+    """Between plain boundaries the host queues chunk k+1 before it reads chunk k's
+    metrics, so the device never waits on the host's logging; at an evaluation or a
+    checkpoint it reads first, since the next chunk donates the state."""
+    events = []
+    real_compiled, real_to_host = Trainer.compiled_chunk, loop.multihost.to_host
+
+    def compiled_chunk(self, state):
+        chunk = real_compiled(self, state)
+        return lambda s: (events.append("launch"), chunk(s))[1]
+
+    monkeypatch.setattr(Trainer, "compiled_chunk", compiled_chunk)
+    monkeypatch.setattr(loop.multihost, "to_host",
+                        lambda x: (events.append("read"), real_to_host(x))[1])
+    result = loop.train(_config(), tmp_path / "run")  # boundaries 40, 80 (eval, save), 120, 160
+    assert result.env_steps == 160
+    plain, evaluated = ["launch", "read"], ["read", "read"]  # the next launch; metrics, eval
+    assert events == ["launch", *plain, *evaluated, "launch", *plain, *evaluated]
 
 
 def test_checkpoint_holds_full_state_and_ignores_partial_saves(uninterrupted):

@@ -33,6 +33,7 @@ from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
 from rlvlmf_jax.run.logger import open_logger, summarize
+from rlvlmf_jax.sac import divergence
 from rlvlmf_jax.sac.divergence import DivergenceWatch
 from rlvlmf_jax.sac.rollout import REWARD_SOURCES
 from rlvlmf_jax.sac.training import Trainer, TrainState
@@ -184,17 +185,34 @@ def train(
     watch = DivergenceWatch.resumed(config.seeds, meta)
     final_eval: dict[str, np.ndarray] = {}
     chunks_done = 0
+
+    def more() -> bool:
+        return env_steps < config.steps and (max_chunks is None or chunks_done < max_chunks)
+
+    def launch(state: TrainState):
+        """Queues a chunk and the divergence check of its parameters; waits for nothing."""
+        state, metrics = chunk(state)
+        return state, metrics, divergence.finite_per_seed(state.seeds.sac)
+
+    ready = time.perf_counter()  # when the device last had this loop's attention
+    pending = launch(state) if more() else None
     try:
-        while env_steps < config.steps and (max_chunks is None or chunks_done < max_chunks):
-            t0 = time.perf_counter()
-            state, metrics = chunk(state)
-            metrics = multihost.to_host(metrics)
-            dt = time.perf_counter() - t0
+        while pending is not None:
+            state, metrics, finite = pending
             before, env_steps = env_steps, env_steps + config.train.chunk_steps
             chunks_done += 1
             last = env_steps >= config.steps
+            evaluating = _due(config.eval.every, before, env_steps, last)
+            saving = _due(config.log.checkpoint_every, before, env_steps, last)
+            # Between plain boundaries the next chunk is queued before this one's
+            # metrics are read, so the device never idles while the host logs.
+            # Evaluations and checkpoints read the state first (the chunk donates it).
+            pipelined = more() and not (evaluating or saving)
+            pending = launch(state) if pipelined else None
+            metrics = multihost.to_host(metrics)
+            dt, ready = time.perf_counter() - ready, time.perf_counter()
             scalars = _timings(config, metrics, dt)
-            if _due(config.eval.every, before, env_steps, last):
+            if evaluating:
                 t0 = time.perf_counter()
                 ev = evaluate(state.seeds.sac, eval_key(config, env_steps), config.eval.episodes,
                               config.eval.initial_states)
@@ -202,9 +220,12 @@ def train(
                 scalars["time/eval_s"] = time.perf_counter() - t0
                 final_eval = {k: v for k, v in metrics.items() if k.startswith("eval/")}
             logger.log(env_steps, metrics, scalars)
-            watch.check(state.seeds.sac, env_steps)  # raises when every seed diverged
-            if _due(config.log.checkpoint_every, before, env_steps, last):
+            watch.check_finite(finite, env_steps)  # raises when every seed diverged
+            if saving:
                 ckpt.save(env_steps, state, {"chunks": int(state.chunks), **watch.summary()})
+            if not pipelined and more():
+                ready = time.perf_counter()
+                pending = launch(state)
             _advance(bar, config.train.chunk_steps, metrics, scalars)
         if env_steps >= config.steps and not final_eval:  # a finished run, resumed
             final_eval = multihost.to_host(evaluate(

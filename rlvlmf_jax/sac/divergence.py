@@ -65,7 +65,12 @@ class DivergenceWatch:
 
     def check(self, sac: Any, env_steps: int) -> None:
         """Call after each chunk with ``state.seeds.sac``; raises when no seed is left."""
-        finite = np.asarray(to_host(finite_per_seed(sac)))
+        self.check_finite(finite_per_seed(sac), env_steps)
+
+    def check_finite(self, finite: Any, env_steps: int) -> None:
+        """:meth:`check` given ``finite_per_seed`` of the chunk's parameters, which a
+        pipelined loop queues behind the chunk before the next one donates them."""
+        finite = np.asarray(to_host(finite))
         for seed in np.flatnonzero(~finite).tolist():
             if seed not in self.at_step:
                 self.at_step[seed] = env_steps
