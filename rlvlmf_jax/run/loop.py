@@ -210,7 +210,8 @@ def train(
             pipelined = more() and not (evaluating or saving)
             pending = launch(state) if pipelined else None
             metrics = multihost.to_host(metrics)
-            dt, ready = time.perf_counter() - ready, time.perf_counter()
+            now = time.perf_counter()
+            dt, ready = now - ready, now
             scalars = _timings(config, metrics, dt)
             if evaluating:
                 t0 = time.perf_counter()
