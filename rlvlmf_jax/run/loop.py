@@ -34,7 +34,6 @@ from rlvlmf_jax.run import sharding
 from rlvlmf_jax.run.checkpoint import Checkpointer
 from rlvlmf_jax.run.logger import open_logger, summarize
 from rlvlmf_jax.sac import divergence
-from rlvlmf_jax.sac.divergence import DivergenceWatch
 from rlvlmf_jax.sac.rollout import REWARD_SOURCES
 from rlvlmf_jax.sac.training import Trainer, TrainState
 
@@ -182,7 +181,7 @@ def train(
     logger.log(env_steps, {}, {"time/compile_s": compile_s})
 
     bar = _progress(config, env_steps)
-    watch = DivergenceWatch.resumed(config.seeds, meta)
+    watch = divergence.DivergenceWatch.resumed(config.seeds, meta)
     final_eval: dict[str, np.ndarray] = {}
     chunks_done = 0
 
