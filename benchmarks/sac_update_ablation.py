@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 
 import jax
@@ -213,7 +214,8 @@ def main() -> None:
             jax.random.normal(k[3], (ROWS, OBS)),
             (jax.random.uniform(k[4], (ROWS,)) < 0.01).astype(jnp.float32))
     results = {"device": device_name(), "updates": args.updates, "hidden": args.hidden,
-               "batch_size": args.batch_size, "dtype": args.dtype, "variants": {}}
+               "batch_size": args.batch_size, "dtype": args.dtype,
+               "xla_flags": os.environ.get("XLA_FLAGS", ""), "variants": {}}
     for name in args.variants:
         chunk = make_chunk(_switches(name), args.updates, args.batch_size)
         state = learner.init(jax.random.PRNGKey(1), OBS, ACT, config)
