@@ -193,3 +193,17 @@ def test_evaluation_draws_random_poses_when_training_uses_fixed_ones():
     np.testing.assert_array_equal(cabinet_x[fixed], 0.0)  # the paper's pose, every reset
     assert np.ptp(cabinet_x[randomized]) > 0.05  # MetaWorld's range is x in [-0.1, 0.1]
     assert np.all(np.abs(cabinet_x[randomized]) <= 0.1)
+
+
+def test_an_evaluation_task_first_made_inside_a_trace_holds_no_tracer():
+    """A fixed-start task builds its randomised variant on first use, and the first use
+    is usually inside the jitted evaluation. A model put on the device there must still
+    be concrete: ``rlvlmf eval`` renders its GIF from the same variant in another jit,
+    where a leaked tracer raised UnexpectedTracerError."""
+    fixed = envs.make("drawer-open")
+    jax.jit(lambda key: fixed.evaluation_task().reset(key).obs)(jax.random.key(0))
+    variant = fixed.evaluation_task()
+    assert variant.randomize and variant is fixed.evaluation_task()
+    leaked = [x for x in jax.tree.leaves(variant.mjx_model) if isinstance(x, jax.core.Tracer)]
+    assert not leaked, f"{len(leaked)} tracer leaves in the variant's model"
+    jax.jit(variant.reset)(jax.random.key(1))  # used in a second trace

@@ -337,3 +337,21 @@ def test_a_tie_goes_to_the_lower_geom_id_in_both_drivers():
     np.testing.assert_array_equal(grouped, unrolled)
     assert grouped[8, 8] == unrolled[8, 8] == c_gid[8, 8] == 0
     assert np.mean(grouped == c_gid) > 0.9
+
+
+def test_an_episode_rendered_a_few_steps_per_call_equals_one_call():
+    """``render_over_time`` (GIFs of whole episodes: one call for all of a long episode's
+    frames needs GBs) gives the frames of one ``task.render`` call, also when the
+    episode's length is no multiple of the steps per call."""
+    from rlvlmf_jax import envs
+    from rlvlmf_jax.run import rollouts
+
+    task = envs.make("cartpole")
+    frames = rollouts.random_rollout_frames(task, 0, 6)  # [7, ...]
+    pairs = jax.tree.map(lambda x: jnp.stack([x, x[::-1]], axis=1), frames)  # [7, 2, ...]
+    whole = np.asarray(task.render(pairs, 16))
+    blocks = np.asarray(rollouts.render_over_time(task, pairs, 16, per_step=2,
+                                                  frames_per_call=6))  # 3 steps a call
+    assert blocks.shape == whole.shape == (7, 2, 16, 16, 3)
+    np.testing.assert_array_equal(blocks, whole)
+    assert np.any(whole[0] != whole[-1])  # the pole moved: the frames are not all alike

@@ -51,6 +51,24 @@ def test_eval_writes_results_gif_and_curve(run_dir, capsys):
     assert (run_dir / "eval" / "learning_curve.png").stat().st_size > 1000
 
 
+def test_the_eval_gif_shows_hidden_geoms_unless_the_vlm_view_is_asked(run_dir, monkeypatch):
+    """People watch the GIF: the MetaWorld gripper, hidden from the VLM, is drawn in it;
+    ``--vlm-view`` draws the VLM's images instead."""
+    from rlvlmf_jax.run import rollouts
+
+    seen, render = [], rollouts.render_over_time
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("show_hidden"))
+        return render(*args, **kwargs)
+
+    monkeypatch.setattr(rollouts, "render_over_time", spy)
+    for flags in ([], ["--vlm-view"]):
+        assert cli.main(["eval", str(run_dir), "--gif-episodes", "1", "--size", "16",
+                         *flags]) == 0
+    assert seen == [True, False]
+
+
 def test_a_damaged_metrics_log_is_said_not_drawn_silently(tmp_path, capsys):
     """Lines that are not records are skipped and counted; a log with none left, or
     none at all, is a problem `rlvlmf eval` reports (it used to draw empty axes)."""

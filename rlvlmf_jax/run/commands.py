@@ -75,7 +75,8 @@ def run_render(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     if out.suffix.lower() == ".gif":
         frames = rollouts.random_rollout_frames(task, args.seed, args.steps or task.horizon)
-        rgb = task.render(frames, size, show_hidden=args.show_hidden, shadows=not args.no_shadows)
+        rgb = rollouts.render_over_time(task, frames, size, show_hidden=args.show_hidden,
+                                        shadows=not args.no_shadows)
         images.save_gif(out, np.asarray(rgb), task.dt)
     else:
         frames = rollouts.random_frames(task, args.seed, args.batch)

@@ -20,7 +20,7 @@ import numpy as np
 
 from rlvlmf_jax._compile import jit_fast_compile
 from rlvlmf_jax.run import config as cfg
-from rlvlmf_jax.run import loop
+from rlvlmf_jax.run import loop, rollouts
 from rlvlmf_jax.run.checkpoint import Checkpointer
 from rlvlmf_jax.run.images import save_gif
 from rlvlmf_jax.run.logger import read, summarize
@@ -71,10 +71,13 @@ def evaluate_run(run_dir: Path, episodes: int | None = None, step: int | None = 
 
 
 def episode_frames(
-    run_dir: Path, seed_index: int = 0, episodes: int = 4, size: int | None = None
+    run_dir: Path, seed_index: int = 0, episodes: int = 4, size: int | None = None,
+    show_hidden: bool = True,
 ) -> tuple[np.ndarray, float]:
     """uint8 ``[T + 1, size, episodes * size, 3]`` episodes side by side, and the task's
-    seconds per step."""
+    seconds per step. ``show_hidden``: draw the geoms the VLM's images leave out (the
+    MetaWorld gripper); a video is for people, and without the gripper a policy that has
+    not yet moved the object shows a still picture."""
     config, trainer, sac, step = load_policy(run_dir)
     if not 0 <= seed_index < config.seeds:
         raise cfg.ConfigError(f"--seed-index must be in [0, {config.seeds})")
@@ -85,7 +88,9 @@ def episode_frames(
     r = rollout_fn(one, key)
     size = size or getattr(task, "vlm_image_size", 128)
     try:
-        images = np.array(task.render(r.frames, size))  # [T + 1, E, H, W, 3]
+        # [T + 1, E, H, W, 3], a few time steps per call: a whole episode in one is GBs
+        images = np.array(rollouts.render_over_time(task, r.frames, size, episodes,
+                                                    show_hidden=show_hidden))
     except (NotImplementedError, AttributeError, TypeError, ValueError) as err:
         raise RenderError(f"the task's renderer failed ({type(err).__name__}: {err})") from err
     alive = np.asarray(r.alive) > 0  # [T, E]
@@ -148,8 +153,10 @@ def run_eval(
     gif_episodes: int = 4,
     seed_index: int = 0,
     size: int | None = None,
+    vlm_view: bool = False,
 ) -> tuple[dict, list[str]]:
-    """Everything ``rlvlmf eval`` does; returns the results and problems met."""
+    """Everything ``rlvlmf eval`` does; returns the results and problems met.
+    ``vlm_view``: the GIF as the VLM sees the task (hidden geoms left out)."""
     out_dir = run_dir / "eval"
     out_dir.mkdir(exist_ok=True)
     results = evaluate_run(run_dir, episodes)
@@ -157,7 +164,8 @@ def run_eval(
     problems = plot_learning_curve(run_dir / "metrics.jsonl", out_dir / "learning_curve.png")
     if gif:
         try:
-            frames, dt = episode_frames(run_dir, seed_index, gif_episodes, size)
+            frames, dt = episode_frames(run_dir, seed_index, gif_episodes, size,
+                                        show_hidden=not vlm_view)
         except RenderError as err:
             problems.append(f"no GIF: {err}")
         else:

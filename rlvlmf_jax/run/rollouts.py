@@ -1,4 +1,5 @@
-"""Random-action rollouts that yield frames to look at (for `rlvlmf render` and demos)."""
+"""Random-action rollouts that yield frames to look at (for `rlvlmf render` and demos),
+and the rendering of a whole episode's frames for a GIF."""
 
 from __future__ import annotations
 
@@ -46,3 +47,26 @@ def random_frames(task: Task, seed: int, n: int, max_steps: int | None = None) -
     frames = jax.vmap(lambda k: _rollout(task, k, max_steps))(jax.random.split(k_rollouts, n))
     times = jax.random.randint(k_times, (n,), 0, max_steps + 1)
     return jax.tree.map(lambda x: x[jnp.arange(n), times], frames)
+
+
+# Frames ray-cast per call when rendering a whole episode. One call renders every frame
+# it is given at once, with per-pixel temporaries for every geom: a 500-step MetaWorld
+# episode of 4 evaluation episodes at 300x300 asked the CPU for 64 GB in one call
+# (about 32 MB a frame). 16 frames keep a call near half a GB.
+FRAMES_PER_CALL = 16
+
+
+def render_over_time(task: Task, frames: FrameState, size: int, per_step: int = 1,
+                     frames_per_call: int = FRAMES_PER_CALL, **render_options) -> jax.Array:
+    """``task.render`` of frames ``[T, ...]``, a few time steps per call (``per_step``:
+    frames at each time step, e.g. episodes side by side), so memory stays bounded
+    whatever the episode length: uint8 ``[T, ..., size, size, 3]``."""
+    steps_per_call = max(1, frames_per_call // max(1, per_step))
+    return _render_over_time(task, frames, size, steps_per_call,
+                             tuple(sorted(render_options.items())))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2, 3, 4))
+def _render_over_time(task, frames, size, steps_per_call, render_options):
+    return jax.lax.map(lambda f: task.render(f, size, **dict(render_options)), frames,
+                       batch_size=steps_per_call)

@@ -105,6 +105,9 @@ def register(subparsers) -> None:
     e.add_argument("--gif-episodes", type=int, default=4, help="episodes in the GIF")
     e.add_argument("--seed-index", type=int, default=0, help="seed drawn in the GIF")
     e.add_argument("--size", type=int, help="GIF frame side in pixels")
+    e.add_argument("--vlm-view", action="store_true",
+                   help="draw the GIF as the VLM sees it: without the geoms its images hide "
+                        "(the MetaWorld gripper)")
     e.set_defaults(func=_eval)
 
 
@@ -302,6 +305,7 @@ def _eval(args) -> int:
             gif_episodes=args.gif_episodes,
             seed_index=args.seed_index,
             size=args.size,
+            vlm_view=args.vlm_view,
         )
     except (cfg.ConfigError, CheckpointError) as err:
         raise UsageError(str(err)) from None
