@@ -209,3 +209,30 @@ def test_resuming_a_finished_learned_run_keeps_its_final_evaluation(tmp_path, mo
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["eval/return"]["mean"] == 7.0 and summary["eval/success_rate"]["mean"] == 1.0
     assert summary["oracle/http_calls"] == 14.0  # the checkpoint's 10 and the resume's 4
+
+
+def test_a_run_that_ends_before_its_first_session_is_warned_about(tmp_path, capsys,
+                                                                  monkeypatch, tiny_overrides):
+    """--steps at or below seed + pre-training steps asks for no label: said at the start
+    (the run itself is valid; its reward model is just never fitted)."""
+    from rlvlmf_jax.pebble.core import no_feedback_problem
+    from rlvlmf_jax.run import learned
+
+    short = cfg.resolve("cartpole", "learned", None, dict(tiny_overrides, steps=200))
+    assert short.train.learning_starts + short.pebble.unsup_steps == 200
+    assert "step 200" in no_feedback_problem(short.train, short.pebble, short.steps)
+    longer = dataclasses.replace(short, steps=300)
+    assert no_feedback_problem(longer.train, longer.pebble, longer.steps) is None
+    none_wanted = dataclasses.replace(short.pebble, budget=0)
+    assert no_feedback_problem(short.train, none_wanted, short.steps) is None
+
+    class Stop(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise Stop
+
+    monkeypatch.setattr(learned, "make_algo", stop)  # the warning comes before any compile
+    with pytest.raises(Stop):
+        train_learned(short, tmp_path / "run")
+    assert "warning: the first feedback session would come at step 200" in capsys.readouterr().err

@@ -133,6 +133,18 @@ def check_schedule(train: TrainConfig, pebble: PebbleConfig) -> None:
                              f"({train.chunk_steps}): sessions happen between chunks")
 
 
+def no_feedback_problem(train: TrainConfig, pebble: PebbleConfig, steps: int) -> str | None:
+    """Why a learned run of ``steps`` steps would never ask for a label, or None. Not an
+    error (a run may be cut short on purpose), but worth a warning: its SAC then trains
+    on the k-NN pre-training reward, and its reward model is never fitted."""
+    first = train.learning_starts + pebble.unsup_steps
+    if pebble.budget > 0 and first >= steps:
+        return (f"the first feedback session would come at step {first} "
+                "(train.learning_starts + pebble.unsup_steps), not before the run ends at "
+                f"{steps}: no labels will be asked for and the reward model is never fitted")
+    return None
+
+
 @struct.dataclass
 class PebbleParams:
     """One seed's reward-side state (``SeedState.reward_params``)."""

@@ -25,6 +25,7 @@ import numpy as np
 
 from rlvlmf_jax import errors
 from rlvlmf_jax.oracle import teachers
+from rlvlmf_jax.pebble.core import no_feedback_problem
 from rlvlmf_jax.pebble.loop import RLVLMF, LoopProgress, progress_bar_for
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop as gt_loop
@@ -65,6 +66,9 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     if oracle is None:  # a bad teacher setting fails before the run directory exists
         check_teacher(config.oracle, config.pebble.feedback)
         check_processes(config.oracle)
+    problem = no_feedback_problem(config.train, config.pebble, config.steps)
+    if problem:
+        errors.note(f"warning: {problem}")
     algo = make_algo(config, task)
     gt_loop._prepare_dir(run_dir, config, resume, algo.trainer)
     ckpt = Checkpointer(run_dir / "checkpoints", keep=config.log.keep_checkpoints)
