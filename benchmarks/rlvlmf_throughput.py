@@ -82,9 +82,10 @@ def one_run(base: cfg.RunConfig, latency: float, in_flight: int,
         "env_steps_per_s_chunk_only": (len(steady) * chunk_steps
                                        / sum(r["time/chunk_s"] for r in steady))
         if steady else float("nan"),
+        # None (JSON null) where too few chunks are timed to leave the last one out
         "env_steps_per_s_before_drain": (
             (len(steady) - 1) * chunk_steps / sum(r["time/wall_s"] for r in steady[:-1]))
-        if len(steady) > 1 else float("nan"),
+        if len(steady) > 1 else None,
         "last_chunk_wall_s": steady[-1]["time/wall_s"] if steady else float("nan"),
         "chunk_walls_s": [round(r["time/wall_s"], 3) for r in steady],
         "env_steps_per_s_end_to_end": config.seeds * config.steps / wall,
@@ -145,11 +146,15 @@ def main(argv=None) -> int:
     if len(rows) > 1 and rows[0]["latency_s"] == 0:
         for r in rows[1:]:
             r["ratio_to_zero_latency"] = r["env_steps_per_s"] / rows[0]["env_steps_per_s"]
-            r["ratio_before_drain"] = (r["env_steps_per_s_before_drain"]
-                                       / rows[0]["env_steps_per_s_before_drain"])
+            before = r["env_steps_per_s_before_drain"]
+            zero = rows[0]["env_steps_per_s_before_drain"]
+            r["ratio_before_drain"] = before / zero if before and zero else None
+            drain = (f"{100 * r['ratio_before_drain']:.1f}% before the final wait for labels"
+                     if r["ratio_before_drain"] else
+                     "too few timed chunks to leave out the final wait for labels")
             print(f"latency {r['latency_s']} s x {r['in_flight']} in flight: "
                   f"{100 * r['ratio_to_zero_latency']:.1f}% of the zero-latency env steps/s "
-                  f"({100 * r['ratio_before_drain']:.1f}% before the final wait for labels)")
+                  f"({drain})")
     if args.out:
         Path(args.out).write_text(json.dumps({**info, "results": rows}, indent=2) + "\n")
     return 0
