@@ -30,6 +30,7 @@ import mujoco
 from brax.envs.base import Env, State
 from mujoco import mjx
 
+from rlvlmf_jax._mjx import put_model
 from rlvlmf_jax.render import Renderer
 
 
@@ -90,13 +91,7 @@ class Task(Env):
 
     def __init__(self, xml: str, n_substeps: int):
         self.mj_model = mujoco.MjModel.from_xml_string(xml)
-        # this process's device: MJX's default, jax.devices()[0], is process 0's alone
-        # when several processes share a run (sharding.maybe_initialize_distributed).
-        # Eagerly even inside a trace: a task made there (a fixed-start task's lazily
-        # built evaluation variant, first used in the jitted evaluation) would otherwise
-        # keep that trace's tracers in its model and fail in the next jit that uses it.
-        with jax.ensure_compile_time_eval():
-            self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
+        self.mjx_model = put_model(self.mj_model)  # this process's device, never a tracer
         self.n_substeps = n_substeps
         self._renderers: dict[tuple, Renderer] = {}
 

@@ -38,6 +38,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from rlvlmf_jax._mjx import put_model
 from rlvlmf_jax.render import geometry as geo
 from rlvlmf_jax.render import primitives as prim
 
@@ -82,11 +83,8 @@ class Scene:
             # mjx.ray skips geom types it has no routine for (hfield): relabelling every
             # non-mesh geom as one leaves mjx.ray the meshes only. Relies on mjx.ray's
             # per-type dispatch (mujoco.mjx._src.ray._RAY_FUNC); covered by the tests.
-            # this process's own device; eagerly even inside a trace (a renderer is
-            # often first built in a jitted render), so no tracer outlives it
-            with jax.ensure_compile_time_eval():
-                mx = mjx.put_model(mj_model, device=jax.local_devices()[0])
-                mx = geo.guard_materials(mx)
+            with jax.ensure_compile_time_eval():  # as put_model: no tracer outlives it
+                mx = geo.guard_materials(put_model(mj_model))
             gtype = np.where(meshes, geo.MESH, int(mujoco.mjtGeom.mjGEOM_HFIELD))
             self.mesh_model = mx.replace(geom_type=gtype.astype(mx.geom_type.dtype))
 

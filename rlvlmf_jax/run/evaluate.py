@@ -153,10 +153,10 @@ def run_eval(
     gif_episodes: int = 4,
     seed_index: int = 0,
     size: int | None = None,
-    vlm_view: bool = False,
+    show_hidden: bool = True,
 ) -> tuple[dict, list[str]]:
     """Everything ``rlvlmf eval`` does; returns the results and problems met.
-    ``vlm_view``: the GIF as the VLM sees the task (hidden geoms left out)."""
+    ``show_hidden``: as :func:`episode_frames` (False: the GIF as the VLM sees it)."""
     out_dir = run_dir / "eval"
     out_dir.mkdir(exist_ok=True)
     results = evaluate_run(run_dir, episodes)
@@ -164,8 +164,7 @@ def run_eval(
     problems = plot_learning_curve(run_dir / "metrics.jsonl", out_dir / "learning_curve.png")
     if gif:
         try:
-            frames, dt = episode_frames(run_dir, seed_index, gif_episodes, size,
-                                        show_hidden=not vlm_view)
+            frames, dt = episode_frames(run_dir, seed_index, gif_episodes, size, show_hidden)
         except RenderError as err:
             problems.append(f"no GIF: {err}")
         else:

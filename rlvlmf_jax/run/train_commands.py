@@ -305,7 +305,7 @@ def _eval(args) -> int:
             gif_episodes=args.gif_episodes,
             seed_index=args.seed_index,
             size=args.size,
-            vlm_view=args.vlm_view,
+            show_hidden=not args.vlm_view,
         )
     except (cfg.ConfigError, CheckpointError) as err:
         raise UsageError(str(err)) from None
