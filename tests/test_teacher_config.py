@@ -247,3 +247,50 @@ def test_label_accuracy_by_gap_matches_a_hand_count():
     np.testing.assert_allclose(acc["correct"][[0, 1, 9]], [0.5, 0.0, 0.5])
     np.testing.assert_allclose(acc["incorrect"][[0, 1, 9]], [0.0, 1.0, 0.0])
     np.testing.assert_allclose(acc["no_preference"][[0, 1, 9]], [0.5, 0.0, 0.5])
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:  # bound, then closed: nothing listens there now
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_vlm_run_whose_server_is_down_fails_in_one_line_before_its_run_directory(
+        tmp_path, capsys):
+    from rlvlmf_jax import cli
+
+    out = tmp_path / "run"
+    url = f"http://127.0.0.1:{_closed_port()}/v1"
+    t0 = time.monotonic()
+    assert cli.main(["train", "cartpole", "--reward", "learned", "--oracle", "vlm",
+                     "--backend", "vllm", "--base-url", url, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert time.monotonic() - t0 < 30 and not out.exists()
+    assert len(err.splitlines()) == 1 and f"cannot reach {url}" in err, err
+    assert "oracle.probe=false" in err
+
+
+def test_the_probe_passes_a_live_server_and_can_be_turned_off(monkeypatch):
+    from rlvlmf_jax.oracle.mock_server import MockConfig, MockVLMServer
+    from rlvlmf_jax.oracle.transport import FatalOracleError, probe
+    from rlvlmf_jax.run.teacher import check_teacher
+
+    server = MockVLMServer(MockConfig()).start()
+    try:
+        check_teacher(TeacherConfig(kind="vlm", backend="vllm", base_url=server.openai_url))
+    finally:
+        server.stop()
+    dead = f"http://127.0.0.1:{_closed_port()}/v1"
+    with pytest.raises(FatalOracleError, match="cannot reach"):
+        check_teacher(TeacherConfig(kind="vlm", backend="vllm", base_url=dead))
+    check_teacher(TeacherConfig(kind="vlm", backend="vllm", base_url=dead, probe=False))
+    monkeypatch.setenv("HTTP_PROXY", "http://127.0.0.1:9")  # the proxy's job, not ours
+    monkeypatch.delenv("NO_PROXY", raising=False)
+    monkeypatch.delenv("no_proxy", raising=False)
+    check_teacher(TeacherConfig(kind="vlm", backend="vllm", base_url=dead))
+    with pytest.raises(FatalOracleError, match="no http"):
+        probe("ftp://example.org/v1", 1.0)
+    with pytest.raises(FatalOracleError, match="base_url"):
+        probe("http://127.0.0.1:notaport/v1", 1.0)

@@ -23,8 +23,10 @@ import json
 import logging
 import os
 import random
+import socket
 import threading
 import time
+import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -52,6 +54,31 @@ class RequestRejected(OracleError):
 
 class RetriesExhausted(OracleError):
     """Transient failures outlasted the retry budget."""
+
+
+def probe(base_url: str, timeout_s: float) -> None:
+    """Raises :class:`FatalOracleError` (one line) unless ``base_url``'s host accepts a
+    TCP connection within ``timeout_s``: a run checks this before it starts, so a server
+    that is down or a mistyped URL fails at once rather than at the first feedback
+    session, after a minute of retries. Behind a proxy (``HTTPS_PROXY`` and the like)
+    the proxy reaches the host, not we, so nothing is checked."""
+    parts = urllib.parse.urlsplit(base_url)
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError as err:  # a port that is no number
+        raise FatalOracleError(f"oracle base_url {base_url!r}: {err}") from None
+    if parts.scheme not in ("http", "https") or not host:
+        raise FatalOracleError(f"oracle base_url {base_url!r} is no http(s)://HOST[:PORT] URL")
+    if requests.utils.get_environ_proxies(base_url):
+        return
+    port = port or (443 if parts.scheme == "https" else 80)
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as err:
+        why = err.strerror or type(err).__name__
+        raise FatalOracleError(f"cannot reach {base_url} ({host}:{port}: {why}); is the "
+                               f"server up and oracle.base_url right? (oracle.probe=false "
+                               f"skips this check)") from None
 
 
 class Secret:

@@ -70,6 +70,9 @@ class TeacherConfig:
     """vlm: API root (empty: the backend's)."""
     api_key_env: str = ""
     """vlm: environment variable holding the API key (empty: the backend's)."""
+    probe: bool = True
+    """vlm: before the run starts, check that base_url's host accepts a connection (a
+    dead server or a wrong URL fails in one line at once, not at the first session)."""
     prompt: str = "two_stage"
     """vlm/mock-vlm: two_stage (the paper's) or single_stage (its ablation)."""
     cache: str = ""
@@ -239,5 +242,10 @@ def check_teacher(config: TeacherConfig, feedback: str = "preference") -> None:
     from rlvlmf_jax.oracle import config as oc
 
     if config.kind == "vlm":
+        from rlvlmf_jax.oracle.transport import probe
+
         prompt = "score" if feedback == "score" else None
-        oc.resolve_api_key(_vlm_config(config, None, prompt).backend)
+        vlm = _vlm_config(config, None, prompt)
+        oc.resolve_api_key(vlm.backend)
+        if config.probe:
+            probe(vlm.backend.base_url, vlm.connect_timeout_s)
