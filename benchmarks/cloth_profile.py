@@ -7,7 +7,9 @@ projection. This times, at each batch size, the whole step (with and without
 self-collision, and with the partners' top-k as max-and-mask passes instead of
 ``lax.top_k``) and each piece of one substep on its own, vmapped over the batch, on
 a folded cloth (after the scripted expert's step, so the layers touch). The pieces
-times ``substeps`` (and ``iterations``) should add up to about the step.
+times ``substeps`` (and ``iterations``) should add up to about the step. Last, the
+step and the expert's success with the partner list kept for ``partner_refresh``
+substeps (``--refresh``): what the partner search costs and what skipping it loses.
 
     python benchmarks/cloth_profile.py --out results/cloth_profile.json   # GPU
     python benchmarks/cloth_profile.py --quick                            # CPU
@@ -29,8 +31,8 @@ from rlvlmf_jax.envs import particles as pbd
 
 from _timing import device_name, fill_defaults, timed  # benchmarks/_timing.py
 
-FULL = dict(batches=(256, 1024), substeps=160, repeats=3)
-QUICK = dict(batches=(4,), substeps=8, repeats=1)
+FULL = dict(batches=(256, 1024), substeps=160, repeats=3, refresh=(1, 2, 4, 8))
+QUICK = dict(batches=(4,), substeps=8, repeats=1, refresh=(1, 2))
 
 
 def folded_states(task, batch: int):
@@ -44,6 +46,20 @@ def folded_states(task, batch: int):
 def step_seconds(task, s0, act, repeats: int) -> tuple[float, float]:
     run = jax.jit(jax.vmap(task.step))
     return timed(lambda: jax.block_until_ready(run(s0, act).obs), repeats)
+
+
+def refresh_rows(s0, act, refreshes, repeats: int, **kwargs) -> list[dict]:
+    """The whole step and the expert's fold with the partner list kept for
+    ``partner_refresh`` substeps: what each saving costs in folding."""
+    rows = []
+    for k in refreshes:
+        task = envs.make("cloth-fold", partner_refresh=k, **kwargs)
+        out = jax.jit(jax.vmap(task.step))(s0, act)
+        rows.append({"partner_refresh": k,
+                     "step_s": step_seconds(task, s0, act, repeats)[1],
+                     "expert_success": float(jnp.mean(out.info["success"])),
+                     "expert_progress": float(jnp.mean(out.info["progress"]))})
+    return rows
 
 
 def piece_functions(task):
@@ -97,6 +113,7 @@ def main(argv=None) -> int:
     p.add_argument("--batches", type=int, nargs="+")
     p.add_argument("--substeps", type=int, help="PBD substeps per action (160 is the task's)")
     p.add_argument("--repeats", type=int)
+    p.add_argument("--refresh", type=int, nargs="+", help="partner_refresh values to compare")
     p.add_argument("--quick", action="store_true", help="CPU smoke size")
     p.add_argument("--out", help="write JSON results here")
     args = p.parse_args(argv)
@@ -116,6 +133,8 @@ def main(argv=None) -> int:
             row["step_topk_passes_s"] = step_seconds(
                 envs.make("cloth-fold", substeps=args.substeps, dt=dt), s0, act, args.repeats)[1]
         row["pieces_s"] = piece_seconds(task, folded, args.repeats)
+        row["partner_refresh"] = refresh_rows(s0, act, args.refresh, args.repeats,
+                                              substeps=args.substeps, dt=dt)
         row["steps_per_s"] = batch / best
         rows.append(row)
         print(json.dumps(row), flush=True)

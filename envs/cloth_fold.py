@@ -52,7 +52,7 @@ def default_config() -> dict[str, Any]:
     return {
         "n": 40, "size": 0.39, "stiffness": (1.0, 0.9, 0.3), "iterations": 8,
         "friction": 0.6, "lift": 0.08, "substeps": 160, "dt": 0.01,
-        "self_collision": True, "randomize": True,
+        "self_collision": True, "randomize": True, "partner_refresh": 1,
     }
 
 
@@ -90,11 +90,15 @@ class ClothFold(ParticleTask):
     def __init__(self, n: int = 40, size: float = 0.39, stiffness=(1.0, 0.9, 0.3),
                  iterations: int = 8, friction: float = 0.6, lift: float = 0.08,
                  substeps: int = 160, dt: float = 0.01, self_collision: bool = True,
-                 randomize: bool = True):
+                 randomize: bool = True, partner_refresh: int = 1):
         """``n`` particles a side over ``size`` m; ``stiffness`` (stretch, shear, bend) in
         [0, 1]; ``iterations`` constraint sweeps a substep; ``friction`` with the table;
-        ``lift`` m is the carrying height; ``substeps`` of ``dt`` s make one action."""
-        _check_config(n, size, stiffness, iterations, friction, lift, substeps, dt)
+        ``lift`` m is the carrying height; ``substeps`` of ``dt`` s make one action.
+        ``partner_refresh``: substeps one self-collision partner list serves (1: found
+        anew every substep, as FleX does; the search is most of a step's time on a GPU,
+        benchmarks/RESULTS.md)."""
+        _check_config(n, size, stiffness, iterations, friction, lift, substeps, dt,
+                      partner_refresh)
         xml = resources.files("rlvlmf_jax.envs").joinpath("assets/cloth_fold.xml").read_text()
         super().__init__(xml, n_substeps=1)
         self.n, self.size = int(n), float(size)
@@ -106,6 +110,7 @@ class ClothFold(ParticleTask):
         self.iterations, self.friction = int(iterations), float(friction)
         self.lift, self.substeps, self.sub_dt = float(lift), int(substeps), float(dt)
         self.self_collision, self.randomize = bool(self_collision), bool(randomize)
+        self.partner_refresh = int(partner_refresh)
         self.passes = pbd.grid_passes(self.n, self.spacing, tuple(stiffness), self.iterations)
         r, c = np.divmod(np.arange(self.n * self.n), self.n)
         self._rc = np.stack([r, c], -1).astype(np.int32)
@@ -159,8 +164,12 @@ class ClothFold(ParticleTask):
                         jnp.where(t < 0.65, seg(up, over, 0.15, 0.65), seg(over, end, 0.65, 0.75)))
         return pos, t < 0.75
 
-    def _substep(self, phys: ClothPhysics, picker: jax.Array, held: jax.Array) -> ClothPhysics:
-        """One PBD substep (Mueller 2007, Algorithm 1) with the corner pinned while held."""
+    def _substep(self, phys: ClothPhysics, picker: jax.Array, held: jax.Array,
+                 partners: jax.Array, refresh: jax.Array) -> tuple[ClothPhysics, jax.Array]:
+        """One PBD substep (Mueller 2007, Algorithm 1) with the corner pinned while held.
+        ``partners`` [N, PARTNERS] are the last substep's self-collision partners, found
+        anew from the predicted positions where ``refresh`` (a loop-level bool, so under
+        ``vmap`` this stays one branch, not both)."""
         dt = self.sub_dt
         w = jnp.ones(self.n * self.n).at[self._corner].set(jnp.where(held, 0.0, 1.0))
         floor = self.thickness / 2
@@ -170,16 +179,11 @@ class ClothFold(ParticleTask):
         p = jnp.where(held, p.at[self._corner].set(picker), p)
         wg = w.reshape(self.n, self.n)
         tether_rest = jnp.asarray(self._tether_rest)
-        n = self.n
 
-        def near_in_grid(i, j):  # grid neighbours: kept apart by the constraints instead
-            (ri, ci), (rj, cj) = jnp.divmod(i, n), jnp.divmod(j, n)
-            return (jnp.abs(ri - rj) <= 1) & (jnp.abs(ci - cj) <= 1)
-
-        if self.self_collision:  # partners found once per substep, within reach of a step
-            reach = 1.5 * self.thickness
-            cand = pbd.hash_neighbors(p, reach, HASH_PER_CELL, HASH_LOAD * self.n * self.n + 1)
-            partners = pbd.prune_candidates(p, cand, near_in_grid, reach, PARTNERS)
+        if self.self_collision and self.partner_refresh == 1:
+            partners = self._find_partners(p)
+        elif self.self_collision:
+            partners = jax.lax.cond(refresh, self._find_partners, lambda _: partners, p)
 
         def sweep(_, carry):
             p, _ = carry
@@ -192,20 +196,34 @@ class ClothFold(ParticleTask):
 
         p, contact = jax.lax.fori_loop(0, self.iterations, sweep, (p, jnp.zeros(p.shape[0], jnp.int32)))
         p = jnp.where(held, p.at[self._corner].set(picker), p)
-        return phys.replace(x=p, v=(p - phys.x) / dt, picker=picker, contact=contact)
+        return phys.replace(x=p, v=(p - phys.x) / dt, picker=picker, contact=contact), partners
+
+    def _find_partners(self, p: jax.Array) -> jax.Array:
+        """The nearest ``PARTNERS`` particles within reach of a substep's motion, grid
+        neighbours excepted (the constraints keep those apart): int32 [N, PARTNERS]."""
+        n, reach = self.n, 1.5 * self.thickness
+
+        def near_in_grid(i, j):
+            (ri, ci), (rj, cj) = jnp.divmod(i, n), jnp.divmod(j, n)
+            return (jnp.abs(ri - rj) <= 1) & (jnp.abs(ci - cj) <= 1)
+
+        cand = pbd.hash_neighbors(p, reach, HASH_PER_CELL, HASH_LOAD * n * n + 1)
+        return pbd.prune_candidates(p, cand, near_in_grid, reach, PARTNERS)
 
     def _advance(self, phys: ClothPhysics, action: jax.Array) -> ClothPhysics:
         place = action * PLACE_RANGE
         start = phys.x[self._corner]
 
         def body(i, carry):
-            ph, peak = carry
+            ph, partners, peak = carry
             picker, held = self._picker_path(i, start, place)
-            ph = self._substep(ph, picker, held)
-            return ph, jnp.maximum(peak, _max_speed(ph.v))
+            ph, partners = self._substep(ph, picker, held, partners,
+                                         i % self.partner_refresh == 0)
+            return ph, partners, jnp.maximum(peak, _max_speed(ph.v))
 
-        init = (phys.replace(picker=start), jnp.zeros(()))
-        phys, peak = jax.lax.fori_loop(0, self.substeps, body, init)
+        none = jnp.full((self.n * self.n, PARTNERS), -1, jnp.int32)
+        init = (phys.replace(picker=start), none, jnp.zeros(()))
+        phys, _, peak = jax.lax.fori_loop(0, self.substeps, body, init)
         # the cloth is at rest between actions (its residual speed is kept as end_speed)
         return phys.replace(v=jnp.zeros_like(phys.v), peak_speed=peak,
                             end_speed=_max_speed(phys.v))
@@ -260,7 +278,8 @@ def _max_speed(v: jax.Array) -> jax.Array:
     return jnp.sqrt(jnp.max(jnp.sum(v * v, -1)))
 
 
-def _check_config(n, size, stiffness, iterations, friction, lift, substeps, dt) -> None:
+def _check_config(n, size, stiffness, iterations, friction, lift, substeps, dt,
+                  partner_refresh) -> None:
     """Raises a one-line ValueError for constructor arguments the physics cannot use."""
     ks = [float(k) for k in np.ravel(stiffness)]
     problems = [
@@ -276,6 +295,8 @@ def _check_config(n, size, stiffness, iterations, friction, lift, substeps, dt) 
         (not (isinstance(substeps, (int, np.integer)) and substeps >= 1),
          f"substeps must be an integer >= 1, got {substeps!r}"),
         (not dt > 0, f"dt must be > 0 s, got {dt!r}"),
+        (not (isinstance(partner_refresh, (int, np.integer)) and partner_refresh >= 1),
+         f"partner_refresh must be an integer >= 1 (substeps), got {partner_refresh!r}"),
     ]
     for bad, message in problems:
         if bad:

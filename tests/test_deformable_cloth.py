@@ -125,6 +125,7 @@ def test_preset_has_the_papers_feedback_schedule():
     (dict(stiffness=(1.0, 0.5)), "stiffness"), (dict(stiffness=(1.0, 2.0, 0.3)), "stiffness"),
     (dict(iterations=0), "iterations"), (dict(friction=-0.1), "friction"),
     (dict(lift=0.0), "lift"), (dict(substeps=0), "substeps"), (dict(dt=0.0), "dt"),
+    (dict(partner_refresh=0), "partner_refresh"),
 ])
 def test_bad_arguments_raise_a_one_line_error(kwargs, word):
     with pytest.raises(ValueError, match=f"^cloth-fold: {word}") as err:
@@ -246,3 +247,18 @@ def test_images_show_the_cloth_and_the_fold(task, full):
     # and the folded half shows its underside (red) where the cloth was yellow
     red = cloth[1, 0] & (shown[1, 0, ..., 1] < shown[1, 0, ..., 0] * 0.6)
     assert red.mean() > 0.5 * frac[1, 0], red.mean()
+
+
+def test_partners_kept_for_two_substeps_still_fold_the_cloth(small):
+    """``partner_refresh=2`` (the partner search is most of a GPU step) changes the
+    physics but not the fold: same success, layers still a thickness apart."""
+    keys = jax.random.split(jax.random.PRNGKey(7), 4)
+    every = _episodes(small, keys, jnp.ones(4, bool))
+    task = envs.make("cloth-fold", n=STATS_N, partner_refresh=2)
+    kept = _episodes(task, keys, jnp.ones(4, bool))
+    assert not np.array_equal(kept["x1"], every["x1"])  # the partner lists really are reused
+    assert np.all(kept["success"] == 1) and np.all(every["success"] == 1)
+    np.testing.assert_allclose(kept["progress"], every["progress"], atol=0.01)
+    for x in kept["x1"]:
+        assert (x[task._half, 2] - x[task._mirror, 2]).min() > 0.3 * task.thickness
+    assert np.all(_min_pair_distance(kept["x1"]) / task.spacing > EXPERT_GAP)
