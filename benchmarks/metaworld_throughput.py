@@ -9,6 +9,8 @@ time (first call minus a steady call) and the device. Every figure is the best o
 
     python benchmarks/metaworld_throughput.py --out metaworld_throughput.json   # GPU
     python benchmarks/metaworld_throughput.py --quick                          # CPU
+    python benchmarks/metaworld_throughput.py --tasks cloth-fold --batches 1024 \
+        --env partner_refresh=4                       # a task's constructor arguments
 """
 
 from __future__ import annotations
@@ -75,6 +77,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--shadows", choices=("off", "on", "both"), default="off",
                    help="shadow rays in the rendered runs (the VLM images use them)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                   help="constructor argument of every task timed (a JSON value or a string)")
     p.add_argument("--out", help="write the JSON here too")
     args = p.parse_args(argv)
     cfg = dict(QUICK if args.quick else FULL)
@@ -82,10 +86,15 @@ def main(argv: list[str] | None = None) -> dict:
     steps = args.steps or cfg["steps"]
     shadow_modes = {"off": [False], "on": [True], "both": [False, True]}[args.shadows]
 
+    env_args = dict(_env_arg(p, a) for a in args.env)
     result = {"device": device_name(), "host": platform.node(), "steps_per_call": steps,
-              "render_size": cfg["size"], "tasks": {}}
+              "render_size": cfg["size"], "env_args": env_args, "tasks": {}}
     for name in args.tasks:
-        task = envs.make(name, randomize=True) if name in TASKS else envs.make(name)
+        kwargs = {"randomize": True, **env_args} if name in TASKS else env_args
+        try:
+            task = envs.make(name, **kwargs)
+        except (TypeError, ValueError) as err:
+            p.error(f"{name}: {err}")
         rows = []
         for batch in batches:
             rows.append({"mode": "state", **bench(task, batch, steps, 0, False, args.repeats)})
@@ -101,6 +110,16 @@ def main(argv: list[str] | None = None) -> dict:
             _write(result, args.out)  # after every batch: a cut-off run keeps its rows
     print(json.dumps(result, indent=1))
     return result
+
+
+def _env_arg(parser: argparse.ArgumentParser, text: str) -> tuple[str, object]:
+    key, eq, value = text.partition("=")
+    if not eq or not key:
+        parser.error(f"--env wants KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 def _write(result: dict, path: str | None) -> None:
