@@ -11,7 +11,8 @@ scrubbed of the API key and never chains the ``requests`` exception (whose text 
 quote URLs and hosts):
 
 * ``FatalOracleError`` -- 401/403/404: a bad key or a bad model; nothing else will work,
-  so the oracle stops at once with one clear message.
+  so the oracle stops at once with one clear message (:func:`probe` raises it too, for
+  a host that takes no connection).
 * ``RequestRejected`` -- another 4xx for this one request (e.g. 400): this pair gets -1.
 * ``RetriesExhausted`` -- 429/5xx/timeouts/resets/malformed replies past ``max_retries``.
 """
@@ -61,7 +62,7 @@ def probe(base_url: str, timeout_s: float) -> None:
     TCP connection within ``timeout_s``: a run checks this before it starts, so a server
     that is down or a mistyped URL fails at once rather than at the first feedback
     session, after a minute of retries. Behind a proxy (``HTTPS_PROXY`` and the like)
-    the proxy reaches the host, not we, so nothing is checked."""
+    it is the proxy that connects to the host, so nothing is checked."""
     parts = urllib.parse.urlsplit(base_url)
     try:
         host, port = parts.hostname, parts.port

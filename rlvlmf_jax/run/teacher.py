@@ -237,8 +237,9 @@ def _vlm_config(config: TeacherConfig, run_dir: Path | None, prompt: str | None 
 
 def check_teacher(config: TeacherConfig, feedback: str = "preference") -> None:
     """Raises what :func:`make_teacher` would (a missing config file, an unknown
-    backend, an unset API key) without starting anything: a run checks this before it
-    creates its run directory."""
+    backend, an unset API key) without starting anything, and, for a real VLM with
+    ``probe`` on, :class:`~rlvlmf_jax.oracle.transport.FatalOracleError` when its server
+    takes no connection: a run checks this before it creates its run directory."""
     from rlvlmf_jax.oracle import config as oc
 
     if config.kind == "vlm":
