@@ -130,6 +130,12 @@ def test_eval_of_a_run_whose_log_is_garbage_says_so(run_dir, tmp_path, capsys):
         (["train", "probe-point", "preset=cartpole"],
          "'preset' is not an override: set it with --config PRESET"),
         (["eval", "/nonexistent/run"], "holds no run"),
+        (["train", "probe-point", "env.colour=red"],
+         "env.colour: probe-point takes no such argument (it takes: terminate_at_wall, horizon)"),
+        (["train", "drawer-open", "env.randomize=true"], "set random_initial_states instead"),
+        (["train", "probe-point", "env=3"], "'env' is a table of arguments, not a value"),
+        (["train", "cloth-fold", "env.partner_refresh=0"],
+         "env: cloth-fold: partner_refresh must be an integer >= 1"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(argv, message, capsys):
@@ -387,3 +393,21 @@ def test_bad_eval_flags_are_one_line_before_any_work(run_dir, capsys, flags, mes
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1, err
     assert files() == before  # nothing written or rewritten
+
+
+def test_task_arguments_reach_the_task_and_stay_with_the_run(tmp_path, capsys, tiny_cli):
+    """``env.NAME=value`` goes to the task's constructor, read as a TOML value; the run's
+    config keeps it, and a resume may not change it (it changes the physics)."""
+    from rlvlmf_jax.run import loop
+
+    out = tmp_path / "run"
+    assert cli.main(["train", "probe-point", "env.horizon=10", "--steps", "80",
+                     "--out", str(out), *tiny_cli]) == 0
+    saved = cfg.load(out / "config.json")
+    assert saved.env == {"horizon": 10}
+    assert loop.make_trainer(saved).task.horizon == 10
+    assert loop.make_trainer(cfg.resolve("probe-point")).task.horizon == 20  # not cached over
+    capsys.readouterr()
+    assert cli.main(["train", "--resume", str(out), "env.horizon=20"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "differs from" in err and "env" in err and len(err.splitlines()) == 1, err

@@ -130,6 +130,10 @@ class RunConfig:
     (the other tasks always start from random states and ignore it)."""
     preset: str = ""
     """Preset the values started from (informational; set by the loader)."""
+    env: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Constructor arguments of the task, e.g. env.partner_refresh=2 for cloth-fold or
+    env.n=20 for a smaller cloth (`help(envs.task_class(TASK))` lists them; a value is
+    read as TOML: 2, 0.5, true, [1.0, 0.9, 0.3], else a string)."""
     sac: SACConfig = SACConfig()
     """SAC learner hyperparameters."""
     train: TrainConfig = TrainConfig()
@@ -152,6 +156,8 @@ class RunConfig:
             raise ValueError(f"seed must be in [0, 2**32), got {self.seed}")
         for section in (self.sac, self.train, self.eval, self.log, self.pebble, self.oracle):
             section.validate()
+        if self.env:
+            check_env_args(self.task, self.env)
         chunk = self.train.chunk_steps  # >= 1 now
         if self.steps < chunk or self.steps % chunk:
             raise ValueError(
@@ -227,6 +233,10 @@ def apply(config: Any, updates: dict[str, Any], prefix: str = "") -> Any:
         if head not in hints:
             known = ", ".join(f.name for f in dataclasses.fields(config))
             raise ConfigError(f"unknown config key {prefix + key!r} (known: {known})")
+        if typing.get_origin(hints[head]) is dict:  # free keys: the task's arguments
+            flat[head] = {**flat.get(head, getattr(config, head)),
+                          **_free_keys(prefix + key, rest, value)}
+            continue
         is_section = dataclasses.is_dataclass(hints[head])
         if is_section and rest:
             nested.setdefault(head, {})[rest] = value
@@ -239,6 +249,43 @@ def apply(config: Any, updates: dict[str, Any], prefix: str = "") -> Any:
     for head, sub in nested.items():
         flat[head] = apply(getattr(config, head), sub, prefix=f"{prefix}{head}.")
     return dataclasses.replace(config, **flat)
+
+
+def _free_keys(key: str, rest: str, value: Any) -> dict[str, Any]:
+    """``env.NAME=value`` (a command-line string read as a TOML value) or a whole
+    ``[env]`` table, as ``{NAME: value}``."""
+    if not rest:
+        if not isinstance(value, dict):
+            raise ConfigError(f"config key {key!r} is a table of arguments, not a value")
+        return dict(value)
+    if "." in rest:
+        raise ConfigError(f"config key {key!r}: an argument name has no dots")
+    if isinstance(value, str):
+        try:
+            value = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            pass  # a plain string
+    return {rest: value}
+
+
+def check_env_args(task: str, env: dict[str, Any]) -> None:
+    """A one-line ConfigError for an ``env`` key the task's constructor does not take
+    (its values are checked when the task is built)."""
+    from rlvlmf_jax import envs
+
+    try:
+        cls = envs.task_class(task)
+    except KeyError:
+        return  # the unknown task is reported by itself
+    params = inspect.signature(cls.__init__).parameters
+    takes = [n for n, p in params.items() if n not in ("self", "randomize")
+             and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    for name in env:
+        if name == "randomize":
+            raise ConfigError("env.randomize: set random_initial_states instead")
+        if name not in takes:
+            raise ConfigError(f"env.{name}: {task} takes no such argument (it takes: "
+                              f"{', '.join(takes) or 'none'})")
 
 
 # The run's identity is chosen by arguments, never by an override: ``task=drawer-open``

@@ -41,8 +41,8 @@ _LOOP_STREAM = 0x100F  # fold_in tag of the loop's keys (sessions, learning, res
 def make_algo(config: cfg.RunConfig, task: Any | None = None) -> RLVLMF:
     if task is not None:
         return RLVLMF(task, config.sac, config.train, config.pebble)
-    return _cached_algo(config.task, config.random_initial_states, config.sac, config.train,
-                        config.pebble)
+    return _cached_algo(config.task, config.random_initial_states, gt_loop.env_key(config.env),
+                        config.sac, config.train, config.pebble)
 
 
 def abstract_state(algo: RLVLMF, config: cfg.RunConfig):
@@ -52,8 +52,10 @@ def abstract_state(algo: RLVLMF, config: cfg.RunConfig):
 
 
 @functools.lru_cache(maxsize=2)
-def _cached_algo(task_name: str, random_initial_states: bool, sac, train, pebble) -> RLVLMF:
-    return RLVLMF(gt_loop.make_task(task_name, random_initial_states), sac, train, pebble)
+def _cached_algo(task_name: str, random_initial_states: bool, env: tuple, sac, train,
+                 pebble) -> RLVLMF:
+    task = gt_loop.make_task(task_name, random_initial_states, dict(env))
+    return RLVLMF(task, sac, train, pebble)
 
 
 def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = False,

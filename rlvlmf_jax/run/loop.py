@@ -58,26 +58,41 @@ def make_trainer(config: cfg.RunConfig, task: Any | None = None) -> Trainer:
         raise cfg.ConfigError(f"reward {config.reward!r} has no SAC-only trainer")
     if task is not None:
         return Trainer(task, config.sac, config.train, REWARD_SOURCES[config.reward])
-    return _cached_trainer(config.task, config.random_initial_states, config.reward,
-                           config.sac, config.train)
+    return _cached_trainer(config.task, config.random_initial_states, env_key(config.env),
+                           config.reward, config.sac, config.train)
 
 
 @functools.lru_cache(maxsize=4)
-def _cached_trainer(task_name: str, random_initial_states: bool, reward: str, sac,
-                    train) -> Trainer:
-    task = make_task(task_name, random_initial_states)
+def _cached_trainer(task_name: str, random_initial_states: bool, env: tuple, reward: str,
+                    sac, train) -> Trainer:
+    task = make_task(task_name, random_initial_states, dict(env))
     return Trainer(task, sac, train, REWARD_SOURCES[reward])
 
 
-def make_task(task_name: str, random_initial_states: bool = False) -> Any:
+def env_key(env: dict[str, Any]) -> tuple:
+    """``config.env`` as a hashable cache key (TOML lists become tuples)."""
+    freeze = lambda v: tuple(map(freeze, v)) if isinstance(v, (list, tuple)) else v  # noqa: E731
+    return tuple(sorted((k, freeze(v)) for k, v in env.items()))
+
+
+def make_task(task_name: str, random_initial_states: bool = False,
+              env: dict[str, Any] | None = None) -> Any:
     """The training task: ``random_initial_states`` reaches tasks with fixed initial
     states (``Task.fixed_initial_states``: the MetaWorld ones); the others are random
-    anyway."""
+    anyway. ``env`` holds constructor arguments (``config.env``); a value the task
+    refuses is a one-line ConfigError."""
     from rlvlmf_jax import envs
 
     cls = envs.task_class(task_name)
-    randomize = random_initial_states and getattr(cls, "fixed_initial_states", False)
-    return cls(randomize=True) if randomize else cls()
+    kwargs = dict(env or {})
+    if random_initial_states and getattr(cls, "fixed_initial_states", False):
+        kwargs["randomize"] = True
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as err:
+        if not env:
+            raise
+        raise cfg.ConfigError(f"env: {err}") from None
 
 
 def eval_key(config: cfg.RunConfig, env_steps: int) -> jax.Array:
