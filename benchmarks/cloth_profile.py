@@ -21,6 +21,7 @@ import argparse
 import functools
 import json
 import sys
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -64,32 +65,13 @@ def refresh_rows(s0, act, refreshes, repeats: int, **kwargs) -> list[dict]:
 
 def piece_functions(task):
     """One substep's pieces, each a function of (particle positions [N, 3], partners)."""
-    n, reach = task.n, 1.5 * task.thickness
+    n = task.n
     w = jnp.ones(n * n)
-    wg = w.reshape(n, n)
-    table = cf.HASH_LOAD * n * n + 1
-
-    def near_in_grid(i, j):
-        (ri, ci), (rj, cj) = jnp.divmod(i, n), jnp.divmod(j, n)
-        return (jnp.abs(ri - rj) <= 1) & (jnp.abs(ci - cj) <= 1)
-
-    def prune(x, passes):
-        cand = pbd.hash_neighbors(x, reach, cf.HASH_PER_CELL, table)
-        i = jnp.arange(x.shape[0])[:, None]
-        j = jnp.maximum(cand, 0)
-        d = x[:, None, :] - x[j]
-        r2 = jnp.sum(d * d, -1)
-        ok = (cand >= 0) & (j != i) & ~near_in_grid(i, j) & (r2 < reach * reach)
-        return _topk.top_k(jnp.where(ok, -r2, -jnp.inf), cf.PARTNERS, passes=passes)[1]
-
     return {
-        "spatial hash": lambda x, p: pbd.hash_neighbors(x, reach, cf.HASH_PER_CELL, table),
-        "hash + prune (lax.top_k)": lambda x, p: pbd.prune_candidates(
-            x, pbd.hash_neighbors(x, reach, cf.HASH_PER_CELL, table), near_in_grid, reach,
-            cf.PARTNERS),
-        "hash + prune (max-and-mask passes)": lambda x, p: prune(x, True),
+        "spatial hash": lambda x, p: task.candidates(x),
+        "hash + prune (lax.top_k)": lambda x, p: task._find_partners(x),
         "one sweep: grid constraints": lambda x, p: pbd.project_grid(
-            x.reshape(n, n, 3), wg, task.passes),
+            x.reshape(n, n, 3), w.reshape(n, n), task.passes),
         "one sweep: tether": lambda x, p: pbd.tether(x, w, x[0], jnp.asarray(task._tether_rest)),
         "one sweep: self-collision projection": lambda x, p: pbd.self_collide(
             x, w, p, task.thickness)[0],
@@ -100,11 +82,15 @@ def piece_functions(task):
 
 def piece_seconds(task, folded, repeats: int) -> dict:
     x = folded.pipeline_state.x
-    partners = jax.jit(jax.vmap(piece_functions(task)["hash + prune (lax.top_k)"]))(x, None)
-    out = {}
-    for name, fn in piece_functions(task).items():
-        run = jax.jit(jax.vmap(fn))
-        out[name] = timed(lambda: jax.block_until_ready(run(x, partners)), repeats)[1]
+    partners = jax.jit(jax.vmap(task._find_partners))(x)
+
+    def seconds(fn):
+        run = jax.jit(jax.vmap(fn))  # traced at its first call
+        return timed(lambda: jax.block_until_ready(run(x, partners)), repeats)[1]
+
+    out = {name: seconds(fn) for name, fn in piece_functions(task).items()}
+    with _forced_topk_passes():
+        out["hash + prune (max-and-mask passes)"] = seconds(lambda x, p: task._find_partners(x))
     return out
 
 
@@ -144,16 +130,10 @@ def main(argv=None) -> int:
     return 0
 
 
-class _forced_topk_passes:
+def _forced_topk_passes():
     """``particles.top_k`` as max-and-mask passes inside the block (the library picks
     them only with several devices); the task's physics is otherwise unchanged."""
-
-    def __enter__(self):
-        self._saved = pbd.top_k
-        pbd.top_k = functools.partial(_topk.top_k, passes=True)
-
-    def __exit__(self, *exc):
-        pbd.top_k = self._saved
+    return mock.patch.object(pbd, "top_k", functools.partial(_topk.top_k, passes=True))
 
 
 if __name__ == "__main__":

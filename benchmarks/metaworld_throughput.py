@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from rlvlmf_jax import envs
+from rlvlmf_jax.run.config import literal
 
 from _timing import device_name, timed  # benchmarks/_timing.py
 
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> dict:
                    help="shadow rays in the rendered runs (the VLM images use them)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
-                   help="constructor argument of every task timed (a JSON value or a string)")
+                   help="constructor argument of every task timed (a TOML value or a string)")
     p.add_argument("--out", help="write the JSON here too")
     args = p.parse_args(argv)
     cfg = dict(QUICK if args.quick else FULL)
@@ -116,10 +117,7 @@ def _env_arg(parser: argparse.ArgumentParser, text: str) -> tuple[str, object]:
     key, eq, value = text.partition("=")
     if not eq or not key:
         parser.error(f"--env wants KEY=VALUE, got {text!r}")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
+    return key, literal(value)
 
 
 def _write(result: dict, path: str | None) -> None:

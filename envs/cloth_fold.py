@@ -180,10 +180,9 @@ class ClothFold(ParticleTask):
         wg = w.reshape(self.n, self.n)
         tether_rest = jnp.asarray(self._tether_rest)
 
-        if self.self_collision and self.partner_refresh == 1:
-            partners = self._find_partners(p)
-        elif self.self_collision:
-            partners = jax.lax.cond(refresh, self._find_partners, lambda _: partners, p)
+        if self.self_collision:
+            partners = (self._find_partners(p) if self.partner_refresh == 1 else
+                        jax.lax.cond(refresh, self._find_partners, lambda _: partners, p))
 
         def sweep(_, carry):
             p, _ = carry
@@ -198,17 +197,25 @@ class ClothFold(ParticleTask):
         p = jnp.where(held, p.at[self._corner].set(picker), p)
         return phys.replace(x=p, v=(p - phys.x) / dt, picker=picker, contact=contact), partners
 
+    @property
+    def reach(self) -> float:
+        """How far self-collision partners are looked for: a thickness plus a substep's
+        motion."""
+        return 1.5 * self.thickness
+
+    def candidates(self, p: jax.Array) -> jax.Array:
+        """The spatial hash's candidate partners within ``reach``: int32 [N, 27 x 6]."""
+        return pbd.hash_neighbors(p, self.reach, HASH_PER_CELL, HASH_LOAD * self.n * self.n + 1)
+
     def _find_partners(self, p: jax.Array) -> jax.Array:
-        """The nearest ``PARTNERS`` particles within reach of a substep's motion, grid
-        neighbours excepted (the constraints keep those apart): int32 [N, PARTNERS]."""
-        n, reach = self.n, 1.5 * self.thickness
+        """The nearest ``PARTNERS`` particles within ``reach``, grid neighbours
+        excepted (the constraints keep those apart): int32 [N, PARTNERS]."""
+        return pbd.prune_candidates(p, self.candidates(p), self._near_in_grid, self.reach,
+                                    PARTNERS)
 
-        def near_in_grid(i, j):
-            (ri, ci), (rj, cj) = jnp.divmod(i, n), jnp.divmod(j, n)
-            return (jnp.abs(ri - rj) <= 1) & (jnp.abs(ci - cj) <= 1)
-
-        cand = pbd.hash_neighbors(p, reach, HASH_PER_CELL, HASH_LOAD * n * n + 1)
-        return pbd.prune_candidates(p, cand, near_in_grid, reach, PARTNERS)
+    def _near_in_grid(self, i: jax.Array, j: jax.Array) -> jax.Array:
+        (ri, ci), (rj, cj) = jnp.divmod(i, self.n), jnp.divmod(j, self.n)
+        return (jnp.abs(ri - rj) <= 1) & (jnp.abs(ci - cj) <= 1)
 
     def _advance(self, phys: ClothPhysics, action: jax.Array) -> ClothPhysics:
         place = action * PLACE_RANGE

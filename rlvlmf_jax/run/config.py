@@ -260,12 +260,16 @@ def _free_keys(key: str, rest: str, value: Any) -> dict[str, Any]:
         return dict(value)
     if "." in rest:
         raise ConfigError(f"config key {key!r}: an argument name has no dots")
-    if isinstance(value, str):
-        try:
-            value = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            pass  # a plain string
-    return {rest: value}
+    return {rest: literal(value) if isinstance(value, str) else value}
+
+
+def literal(text: str) -> Any:
+    """``text`` read as a TOML value (``2``, ``0.5``, ``true``, ``[1.0, 0.9]``), else the
+    string itself: how a task argument is read from the command line."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
 
 
 def check_env_args(task: str, env: dict[str, Any]) -> None:
