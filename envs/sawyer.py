@@ -91,8 +91,12 @@ class SawyerTask(Task):
         if self.randomize:
             return self
         if self._randomized is None:
-            self._randomized = type(self)(randomize=True, goal_observable=self.goal_observable)
+            self._randomized = type(self)(**{**self.constructor_args(), "randomize": True})
         return self._randomized
+
+    def constructor_args(self) -> dict:
+        """The arguments that rebuild this task (its evaluation variant keeps them)."""
+        return {"randomize": self.randomize, "goal_observable": self.goal_observable}
 
     # ---------------------------------------------------------------- gripper state
     def hand_pos(self, data: mjx.Data) -> jax.Array:

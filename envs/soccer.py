@@ -7,7 +7,11 @@ MetaWorld: the ball within 0.07 m of the goal position (the goal body's origin o
 table, 0.1 m behind the goal line). GT progress, as the paper: -||ball - goal||.
 
 The paper starts the gripper close to the object; here the hand starts 0.1 m behind the
-ball, its claw tips at the ball's centre height, ready to push it. The ball touches the
+ball, its claw tips at the ball's centre height, ready to push it. Over randomised
+layouts the hand starts where MetaWorld's does, at the fixed start's (0, 0.5), whatever
+the ball's place; ``hand_behind_ball=True`` keeps the fixed start's pose relative to the
+ball instead (the paper's "gripper moved close to the object" in every layout; an easier
+task than MetaWorld's, so results with it must say so). The ball touches the
 claws' flat box pads (MetaWorld's pad size), not the capsules the other tasks use: a
 capsule deflects a pushed ball sideways. The goal is a mocap body so each environment
 of a batch can place it anywhere without a batched model; a third, geomless mocap body
@@ -22,6 +26,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import State
 from mujoco import mjx
 from rlvlmf_jax.envs import sawyer
@@ -39,7 +44,7 @@ MOUTH_HALF_WIDTH = 0.1  # MetaWorld's reward: beside the mouth beyond this |dx|
 
 def default_config() -> dict[str, Any]:
     """Constructor arguments of `Soccer` and their defaults."""
-    return {"randomize": False, "goal_observable": True}
+    return {"randomize": False, "goal_observable": True, "hand_behind_ball": False}
 
 
 class Soccer(sawyer.SawyerTask):
@@ -49,12 +54,28 @@ class Soccer(sawyer.SawyerTask):
     success_rule = "the ball's centre within 0.07 m of the goal position (MetaWorld v2)"
     hand_init = (0.0, 0.5, 0.07)
 
-    def __init__(self, randomize: bool = False, goal_observable: bool = True):
+    def __init__(self, randomize: bool = False, goal_observable: bool = True,
+                 hand_behind_ball: bool = False):
         super().__init__("soccer", randomize=randomize, goal_observable=goal_observable)
+        if not isinstance(hand_behind_ball, bool):
+            raise ValueError(f"soccer: hand_behind_ball must be true or false, got {hand_behind_ball!r}")
+        self.hand_behind_ball = hand_behind_ball
         self._ball = self.mj_model.body("soccer_ball").id
         self._qadr = int(self.mj_model.jnt_qposadr[self.mj_model.joint("ball").id])
         self._goal_mocap = int(self.mj_model.body("goal_whole").mocapid[0])
         self._start_mocap = int(self.mj_model.body("ball_start").mocapid[0])
+
+    def constructor_args(self) -> dict[str, Any]:
+        return {**super().constructor_args(), "hand_behind_ball": self.hand_behind_ball}
+
+    def describe(self) -> dict:
+        return {**super().describe(), "hand_behind_ball": self.hand_behind_ball}
+
+    def _start_tcp(self, ball: jax.Array) -> jax.Array:
+        """The claw tips' start for an episode whose ball starts at ``ball``."""
+        if self.hand_behind_ball:
+            return ball + (self.init_tcp - np.asarray(BALL_INIT))
+        return self.init_tcp
 
     def ball_pos(self, data: mjx.Data) -> jax.Array:
         return data.xpos[self._ball]
@@ -67,7 +88,11 @@ class Soccer(sawyer.SawyerTask):
             goal = goal.at[:2].set(goal_xy)
         a = self._qadr
         qpos = qpos.at[a : a + 3].set(ball).at[a + 3 : a + 7].set(jnp.array([1.0, 0, 0, 0]))
-        return qpos, mocap_pos.at[self._goal_mocap].set(goal).at[self._start_mocap].set(ball)
+        mocap_pos = mocap_pos.at[self._goal_mocap].set(goal).at[self._start_mocap].set(ball)
+        if self.hand_behind_ball:
+            hand = ball + (np.asarray(self.hand_init) - np.asarray(BALL_INIT))
+            qpos, mocap_pos = qpos.at[0:3].set(hand), mocap_pos.at[0].set(hand)
+        return qpos, mocap_pos
 
     def _object_pose(self, data):
         w, x, y, z = data.xquat[self._ball]
@@ -107,7 +132,7 @@ class Soccer(sawyer.SawyerTask):
         beside = (ball[1] > goal_line) & (jnp.abs(ball[0] - goal[0]) > MOUTH_HALF_WIDTH)
         penalty = 2.0 * (ball[1] - goal_line) / (1.0 - goal_line)
         in_place = jnp.where(beside, jnp.clip(in_place - penalty, 0.0, 1.0), in_place)
-        reach_margin = jnp.linalg.norm(start - self.init_tcp)
+        reach_margin = jnp.linalg.norm(start - self._start_tcp(start))
         reach = sawyer.tolerance(jnp.linalg.norm(self.tcp(data) - ball), 0.02, reach_margin)
         reward = 3.0 * reach + 6.5 * in_place
         return jnp.where(to_goal < SUCCESS_RADIUS, 10.0, reward)

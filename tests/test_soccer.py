@@ -55,15 +55,15 @@ def _tolerance(x, upper, margin):
 INIT_TCP = np.array([0.0, 0.5, 0.025])  # the hand's start, claw tips 4.5 cm below it
 
 
-def _reference_reward(tcp, ball, goal, start) -> float:
+def _reference_reward(tcp, ball, goal, start, init_tcp=INIT_TCP) -> float:
     """MetaWorld v2's soccer reward in numpy, its margins the episode's starting
-    distances (ball ``start`` to goal, claw tips to the ball)."""
+    distances (ball ``start`` to goal, claw tips ``init_tcp`` to the ball)."""
     to_goal = np.linalg.norm((ball - goal) * [3.0, 1.0, 1.0])
     in_place = _tolerance(to_goal, 0.07, np.linalg.norm((start - goal) * [3.0, 1.0, 1.0]))
     goal_line = goal[1] - 0.1
     if ball[1] > goal_line and abs(ball[0] - goal[0]) > 0.1:
         in_place = np.clip(in_place - 2 * (ball[1] - goal_line) / (1 - goal_line), 0.0, 1.0)
-    reach = _tolerance(np.linalg.norm(tcp - ball), 0.02, np.linalg.norm(start - INIT_TCP))
+    reach = _tolerance(np.linalg.norm(tcp - ball), 0.02, np.linalg.norm(start - init_tcp))
     return 10.0 if to_goal < 0.07 else 3.0 * reach + 6.5 * in_place
 
 
@@ -127,3 +127,31 @@ def test_reset_keeps_the_starting_ball_for_the_margins():
     m = randomized.mj_model
     start = m.body("ball_start").id
     assert not np.any(m.geom_bodyid == start)  # nothing collides with it or draws it
+
+
+def test_hand_behind_ball_starts_every_layout_as_the_fixed_start():
+    """``hand_behind_ball``: the hand starts 0.1 m behind each layout's ball (the fixed
+    start's relative pose), the reward's reach margin follows it, and the evaluation
+    variant keeps the option."""
+    task = envs.make("soccer", randomize=True, hand_behind_ball=True)
+    states = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(1), 8))
+    d = states.pipeline_state
+    balls = np.asarray(jax.vmap(task.ball_pos)(d))
+    hands = np.asarray(jax.vmap(task.hand_pos)(d))
+    assert np.ptp(balls[:, 0]) > 0.05  # the layouts differ
+    np.testing.assert_allclose(hands - balls, np.tile([0.0, -0.1, 0.044], (8, 1)), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(d.mocap_pos[:, 0]), hands, atol=1e-6)
+    tcps = np.asarray(jax.vmap(task.tcp)(d))
+    goals = np.asarray(d.mocap_pos[:, task.mj_model.body("goal_whole").mocapid[0]])
+    rewards = np.asarray(jax.jit(jax.vmap(task._reward))(d, jnp.zeros((8, 4))))
+    for i in range(8):  # the reach margin: claw tips to ball at the start, as fixed
+        start_tcp = balls[i] + (INIT_TCP - [0.0, 0.6, 0.026])
+        expected = _reference_reward(tcps[i], balls[i], goals[i], balls[i], start_tcp)
+        assert rewards[i] == pytest.approx(expected, abs=2e-5)
+    fixed = envs.make("soccer", hand_behind_ball=True)
+    assert fixed.evaluation_task().hand_behind_ball and fixed.evaluation_task().randomize
+    start = jax.jit(fixed.reset)(jax.random.key(0)).pipeline_state
+    np.testing.assert_allclose(np.asarray(fixed.hand_pos(start)), [0.0, 0.5, 0.07], atol=1e-6)
+    assert not envs.make("soccer").evaluation_task().hand_behind_ball
+    with pytest.raises(ValueError, match="hand_behind_ball must be true or false"):
+        envs.make("soccer", hand_behind_ball="yes")
