@@ -5,7 +5,9 @@ Imported by the scripts in this folder (``python benchmarks/X.py`` puts it on th
 
 from __future__ import annotations
 
+import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -17,6 +19,16 @@ def device_name() -> str:
     d = jax.devices()[0]
     kind = getattr(d, "device_kind", d.platform)
     return f"{d.platform}:{kind} ({jax.device_count()} device(s), jax {jax.__version__})"
+
+
+def output_file(text: str) -> Path:
+    """The ``type`` of every ``--out``: its folder is made when the arguments are read, so
+    a long run never ends on a missing folder and loses what it measured."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder; give a file name")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 def timed(fn, repeats: int) -> tuple[float, float]:

@@ -39,7 +39,7 @@ from brax.envs.base import Env, State
 from brax.training.agents.sac import networks as sac_networks
 from brax.training.agents.sac import train as sac
 
-from _timing import fill_defaults  # benchmarks/_timing.py
+from _timing import fill_defaults, output_file  # benchmarks/_timing.py
 from rlvlmf_jax.run import config as cfg
 
 _TASK_KEYS = ("steps", "truncation", "progress", "success")
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true",
                    help="tiny CPU smoke run: other defaults, what you pass still wins")
-    p.add_argument("--out", help="write JSON results here")
+    p.add_argument("--out", type=output_file, help="write JSON results here")
     args = p.parse_args(argv)
     _shim_jax_for_brax()
 

@@ -22,6 +22,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+from _timing import output_file  # benchmarks/_timing.py
 
 from rlvlmf_jax import envs
 from rlvlmf_jax.envs import cloth_fold as cf
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
     p.add_argument("--settings", nargs="+", default=["160x8", "80x4"],
                    help="SUBSTEPSxSWEEPS[/PARTNER_REFRESH] per action")
     p.add_argument("--episodes", type=int, default=24)
-    p.add_argument("--out", help="write JSON results here")
+    p.add_argument("--out", type=output_file, help="write JSON results here")
     args = p.parse_args(argv)
     rows = []
     for setting in args.settings:

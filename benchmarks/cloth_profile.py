@@ -30,7 +30,7 @@ from rlvlmf_jax import _topk, envs
 from rlvlmf_jax.envs import cloth_fold as cf
 from rlvlmf_jax.envs import particles as pbd
 
-from _timing import device_name, fill_defaults, timed  # benchmarks/_timing.py
+from _timing import device_name, fill_defaults, output_file, timed  # benchmarks/_timing.py
 
 FULL = dict(batches=(256, 1024), substeps=160, repeats=3, refresh=(1, 2, 4, 8))
 QUICK = dict(batches=(4,), substeps=8, repeats=1, refresh=(1, 2))
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int)
     p.add_argument("--refresh", type=int, nargs="+", help="partner_refresh values to compare")
     p.add_argument("--quick", action="store_true", help="CPU smoke size")
-    p.add_argument("--out", help="write JSON results here")
+    p.add_argument("--out", type=output_file, help="write JSON results here")
     args = p.parse_args(argv)
     fill_defaults(args, FULL, QUICK)
     dt = 0.01 * 160 / args.substeps  # the same simulated time per action

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from rlvlmf_jax import envs
 from rlvlmf_jax.run import rollouts
 
-from _timing import device_name, timed  # benchmarks/_timing.py
+from _timing import device_name, output_file, timed  # benchmarks/_timing.py
 
 FULL = dict(step_batches=(1, 64, 256, 1024, 4096, 8192), render_batches=(1, 256, 1024, 4096, 8192),
             sizes=(64, 128, 224), steps=200, max_rays=4096 * 128 * 128)
@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="cartpole", choices=envs.names())
     p.add_argument("--quick", action="store_true", help="small sizes for a CPU smoke run")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--out", default=None, help="write results as JSON here")
+    p.add_argument("--out", type=output_file, default=None, help="write results as JSON here")
     p.add_argument("--skip-render", action="store_true")
     p.add_argument("--step-batches", type=int, nargs="+", help="override the state-only batch sizes")
     p.add_argument("--render-batches", type=int, nargs="+", help="override the render batch sizes")

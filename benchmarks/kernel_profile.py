@@ -29,7 +29,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from _timing import device_name  # benchmarks/_timing.py
+from _timing import device_name, output_file  # benchmarks/_timing.py
 
 
 def read_trace(log_dir: Path) -> list[dict]:
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--labels", type=int, default=2000, help="fit: labelled pairs")
     p.add_argument("--epochs", type=int, default=2, help="fit: passes traced")
     p.add_argument("--top", type=int, default=25)
-    p.add_argument("--out", help="write the summary as JSON here")
+    p.add_argument("--out", type=output_file, help="write the summary as JSON here")
     p.add_argument("overrides", nargs="*", help="sac: config overrides, section.key=value")
     args = p.parse_args(argv)
     from rlvlmf_jax.run import config as cfg

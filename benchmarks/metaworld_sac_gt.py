@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _timing import fill_defaults  # benchmarks/_timing.py
+from _timing import fill_defaults, output_file  # benchmarks/_timing.py
 
 TASKS = ("drawer-open", "soccer", "sweep-into")
 
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", help="run directories here (default: a temporary folder)")
     p.add_argument("--quick", action="store_true",
                    help="tiny CPU smoke run: other defaults, what you pass still wins")
-    p.add_argument("--out", help="JSON here; the PNG next to it")
+    p.add_argument("--out", type=output_file, help="JSON here; the PNG next to it")
     p.add_argument("overrides", nargs="*", help="config overrides for every run")
     args = p.parse_args(argv)
     fill_defaults(args, full={"tasks": list(TASKS), "steps": 1_000_000, "eval_every": 50_000},

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from rlvlmf_jax import envs
 from rlvlmf_jax.run.config import literal
 
-from _timing import device_name, timed  # benchmarks/_timing.py
+from _timing import device_name, output_file, timed  # benchmarks/_timing.py
 
 TASKS = ("drawer-open", "soccer", "sweep-into")
 FULL = dict(batches=(1024, 4096), steps=100, size=64)
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                    help="constructor argument of every task timed (a TOML value or a string)")
-    p.add_argument("--out", help="write the JSON here too")
+    p.add_argument("--out", type=output_file, help="write the JSON here too")
     args = p.parse_args(argv)
     cfg = dict(QUICK if args.quick else FULL)
     batches = args.batches or cfg["batches"]

@@ -38,6 +38,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _timing import output_file  # benchmarks/_timing.py
 
 from rlvlmf_jax.oracle.base import PairBatch
 from rlvlmf_jax.oracle.config import BackendConfig, OracleConfig
@@ -139,7 +140,7 @@ def main() -> int:
     parser.add_argument("--two-stage-in-flight", default="32",
                         help="in-flight values also measured with the two-stage prompt "
                         "('' = none; default: %(default)s)")
-    parser.add_argument("--out", default=str(Path(__file__).with_suffix(".json")),
+    parser.add_argument("--out", type=output_file, default=str(Path(__file__).with_suffix(".json")),
                         help="JSON results file (default: %(default)s)")
     args = parser.parse_args()
     rows, load_before = [], load()

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from _timing import device_name, fill_defaults, timed  # benchmarks/_timing.py
+from _timing import device_name, fill_defaults, output_file, timed  # benchmarks/_timing.py
 from rlvlmf_jax import reward as rwd
 from rlvlmf_jax.sac import replay, rollout
 
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
         parser.add_argument(f"--{name}", type=int)
     parser.add_argument("--blocks", type=int, nargs="+")
     parser.add_argument("--skip", choices=["fit", "relabel"], help="time only the other")
-    parser.add_argument("--out", help="write the results as JSON here")
+    parser.add_argument("--out", type=output_file, help="write the results as JSON here")
     args = parser.parse_args(argv)
     fill_defaults(args, FULL, QUICK)
     if args.labels > args.capacity:

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _timing import fill_defaults  # benchmarks/_timing.py
+from _timing import fill_defaults, output_file  # benchmarks/_timing.py
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run.learned import train_learned
 from rlvlmf_jax.run.logger import read
@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     p.add_argument("--in-flight", type=int, default=32, help="pairs answered at once")
     p.add_argument("--quick", action="store_true",
                    help="tiny CPU smoke run: other defaults, what you pass still wins")
-    p.add_argument("--out", help="write JSON results here")
+    p.add_argument("--out", type=output_file, help="write JSON results here")
     p.add_argument("--run-dirs", help="keep each run's directory under this folder")
     p.add_argument("overrides", nargs="*", help="config overrides, section.key=value")
     args = p.parse_args(argv)

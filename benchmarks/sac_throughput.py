@@ -40,7 +40,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from _timing import fill_defaults  # benchmarks/_timing.py
+from _timing import fill_defaults, output_file  # benchmarks/_timing.py
 from rlvlmf_jax.run import config as cfg
 from rlvlmf_jax.run import loop
 from rlvlmf_jax.run.logger import read
@@ -171,7 +171,7 @@ def main(argv=None) -> int:
                    help="--e2e: env steps per seed (default: 1M; --quick: 4000)")
     p.add_argument("--quick", action="store_true",
                    help="tiny CPU smoke run: other defaults, what you pass still wins")
-    p.add_argument("--out", help="write JSON results here")
+    p.add_argument("--out", type=output_file, help="write JSON results here")
     p.add_argument("overrides", nargs="*", help="config overrides, section.key=value")
     args = p.parse_args(argv)
 

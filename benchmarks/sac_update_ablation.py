@@ -31,7 +31,7 @@ import time
 import jax
 import jax.numpy as jnp
 import optax
-from _timing import device_name, fill_defaults
+from _timing import device_name, fill_defaults, output_file
 
 from rlvlmf_jax.sac import learner, losses
 from rlvlmf_jax.sac.config import SACConfig
@@ -195,7 +195,7 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     parser.add_argument("--quick", action="store_true",
                         help="tiny CPU smoke run: other defaults, what you pass still wins")
-    parser.add_argument("--out")
+    parser.add_argument("--out", type=output_file)
     args = parser.parse_args()
     fill_defaults(args, full={"updates": 2000, "repeats": 3, "batch_size": 1024, "hidden": 1024,
                               "dtype": "bfloat16"},

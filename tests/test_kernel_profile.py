@@ -71,3 +71,44 @@ def test_a_trace_without_a_device_says_so(kp, tmp_path):
 def test_no_trace_is_a_clear_error(kp, tmp_path):
     with pytest.raises(FileNotFoundError, match="perfetto_trace"):
         kp.read_trace(tmp_path)
+
+
+
+def _out_argument_types(script: Path) -> list[str]:
+    """The ``type=`` of each ``add_argument("--out", ...)`` call in ``script``."""
+    import ast
+
+    types = []
+    for node in ast.walk(ast.parse(script.read_text())):
+        if (isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "add_argument"
+                and node.args and getattr(node.args[0], "value", None) == "--out"):
+            kind = next((k.value for k in node.keywords if k.arg == "type"), None)
+            types.append(getattr(kind, "id", None))
+    return types
+
+
+def test_every_benchmark_makes_its_out_folder_up_front_and_refuses_a_folder(tmp_path, capsys):
+    """``--out`` is checked when the arguments are read, not after a long run: a missing
+    folder is made, a folder given as the file is a one-line usage error."""
+    import argparse
+    import sys
+
+    scripts = sorted(_SCRIPT.parent.glob("*.py"))
+    with_out = {p.name: _out_argument_types(p) for p in scripts}
+    with_out = {name: kinds for name, kinds in with_out.items() if kinds}
+    assert len(with_out) >= 12 and all(k == ["output_file"] for k in with_out.values()), with_out
+
+    sys.path.insert(0, str(_SCRIPT.parent))
+    try:
+        from _timing import output_file
+    finally:
+        sys.path.remove(str(_SCRIPT.parent))
+    parser = argparse.ArgumentParser(prog="bench")
+    parser.add_argument("--out", type=output_file)
+    target = parser.parse_args(["--out", str(tmp_path / "new" / "deeper" / "r.json")]).out
+    assert target.parent.is_dir() and not target.exists()
+    with pytest.raises(SystemExit) as stop:
+        parser.parse_args(["--out", str(tmp_path)])
+    assert stop.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].endswith(
+        "is a folder; give a file name")
