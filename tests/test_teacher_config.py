@@ -1,6 +1,7 @@
 """The learned-reward run's configuration: teacher choice, schedule checks, slow oracles,
 overlapping label sessions, and the label-accuracy table behind the paper's figure."""
 
+import socket
 import threading
 import time
 
@@ -250,8 +251,6 @@ def test_label_accuracy_by_gap_matches_a_hand_count():
 
 
 def _closed_port() -> int:
-    import socket
-
     with socket.socket() as s:  # bound, then closed: nothing listens there now
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -294,3 +293,37 @@ def test_the_probe_passes_a_live_server_and_can_be_turned_off(monkeypatch):
         probe("ftp://example.org/v1", 1.0)
     with pytest.raises(FatalOracleError, match="base_url"):
         probe("http://127.0.0.1:notaport/v1", 1.0)
+
+
+def test_the_probe_bounds_a_name_lookup_that_hangs(monkeypatch):
+    """``getaddrinfo`` takes no timeout; the probe gives up on it after its own."""
+    from rlvlmf_jax.oracle import transport
+
+    def stuck(*args, **kwargs):
+        time.sleep(5.0)
+        raise AssertionError("the probe should not have waited")
+
+    monkeypatch.setattr(transport.socket, "getaddrinfo", stuck)
+    t0 = time.monotonic()
+    with pytest.raises(transport.FatalOracleError, match="name lookup timed out after 0.3 s"):
+        transport.probe("http://vlm.example.invalid:8000/v1", 0.3)
+    assert time.monotonic() - t0 < 2.0
+
+
+def test_the_probe_tries_each_address_of_a_name(monkeypatch):
+    """A name with several addresses (localhost: often ::1, then 127.0.0.1) reaches a
+    server that listens on a later one, as socket.create_connection would."""
+    from rlvlmf_jax.oracle import transport
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        live, dead = server.getsockname()[1], _closed_port()
+        stream = (socket.AF_INET, socket.SOCK_STREAM, 6, "")
+        monkeypatch.setattr(transport.socket, "getaddrinfo", lambda *a, **k: [
+            (*stream, ("127.0.0.1", dead)), (*stream, ("127.0.0.1", live))])
+        transport._connect("vlm.example", 8000, 2.0)
+        monkeypatch.setattr(transport.socket, "getaddrinfo",
+                            lambda *a, **k: [(*stream, ("127.0.0.1", dead))])
+        with pytest.raises(ConnectionRefusedError):
+            transport._connect("vlm.example", 8000, 2.0)

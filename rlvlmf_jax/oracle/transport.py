@@ -74,12 +74,45 @@ def probe(base_url: str, timeout_s: float) -> None:
         return
     port = port or (443 if parts.scheme == "https" else 80)
     try:
-        socket.create_connection((host, port), timeout=timeout_s).close()
+        _connect(host, port, timeout_s)
     except OSError as err:
-        why = err.strerror or type(err).__name__
+        why = err.strerror or str(err) or type(err).__name__
         raise FatalOracleError(f"cannot reach {base_url} ({host}:{port}: {why}); is the "
                                f"server up and oracle.base_url right? (oracle.probe=false "
                                f"skips this check)") from None
+
+
+def _connect(host: str, port: int, timeout_s: float) -> None:
+    """Opens and closes a TCP connection to ``host:port``. The name lookup gets
+    ``timeout_s`` too: ``getaddrinfo`` takes no timeout, and an unreachable DNS server
+    can hold it for tens of seconds, so it runs on a daemon thread that is left behind
+    if it is late. Each address is tried in turn, as ``socket.create_connection``."""
+    found: list = []
+    lookup = threading.Thread(target=lambda: found.append(_lookup(host, port)), daemon=True)
+    lookup.start()
+    lookup.join(timeout_s)
+    if not found:
+        raise OSError(f"name lookup timed out after {timeout_s:g} s")
+    addresses = found[0]
+    if isinstance(addresses, OSError):
+        raise addresses
+    error: OSError = OSError("no address")
+    for family, kind, proto, _, address in addresses:
+        try:
+            with socket.socket(family, kind, proto) as sock:
+                sock.settimeout(timeout_s)
+                sock.connect(address)
+                return
+        except OSError as err:
+            error = err
+    raise error
+
+
+def _lookup(host: str, port: int) -> list | OSError:
+    try:
+        return socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError as err:
+        return err
 
 
 class Secret:
