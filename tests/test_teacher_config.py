@@ -299,15 +299,21 @@ def test_the_probe_bounds_a_name_lookup_that_hangs(monkeypatch):
     """``getaddrinfo`` takes no timeout; the probe gives up on it after its own."""
     from rlvlmf_jax.oracle import transport
 
+    released = threading.Event()
+
     def stuck(*args, **kwargs):
-        time.sleep(5.0)
-        raise AssertionError("the probe should not have waited")
+        released.wait(10.0)  # the left-behind lookup ends quietly once the test is over
+        return []
 
     monkeypatch.setattr(transport.socket, "getaddrinfo", stuck)
     t0 = time.monotonic()
-    with pytest.raises(transport.FatalOracleError, match="name lookup timed out after 0.3 s"):
-        transport.probe("http://vlm.example.invalid:8000/v1", 0.3)
-    assert time.monotonic() - t0 < 2.0
+    try:
+        with pytest.raises(transport.FatalOracleError,
+                           match="name lookup timed out after 0.3 s"):
+            transport.probe("http://vlm.example.invalid:8000/v1", 0.3)
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        released.set()
 
 
 def test_the_probe_tries_each_address_of_a_name(monkeypatch):
