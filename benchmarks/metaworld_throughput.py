@@ -24,7 +24,8 @@ import jax
 import jax.numpy as jnp
 
 from rlvlmf_jax import envs
-from rlvlmf_jax.run.config import literal
+from rlvlmf_jax.run.config import ConfigError, literal
+from rlvlmf_jax.run.loop import make_task
 
 from _timing import device_name, output_file, timed  # benchmarks/_timing.py
 
@@ -91,11 +92,10 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"device": device_name(), "host": platform.node(), "steps_per_call": steps,
               "render_size": cfg["size"], "env_args": env_args, "tasks": {}}
     for name in args.tasks:
-        kwargs = {"randomize": True, **env_args} if name in TASKS else env_args
-        try:
-            task = envs.make(name, **kwargs)
-        except (TypeError, ValueError) as err:
-            p.error(f"{name}: {err}")
+        try:  # randomised layouts where a task has fixed ones (MetaWorld)
+            task = make_task(name, random_initial_states=True, env=env_args)
+        except ConfigError as err:
+            p.error(str(err))
         rows = []
         for batch in batches:
             rows.append({"mode": "state", **bench(task, batch, steps, 0, False, args.repeats)})

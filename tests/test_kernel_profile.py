@@ -73,7 +73,6 @@ def test_no_trace_is_a_clear_error(kp, tmp_path):
         kp.read_trace(tmp_path)
 
 
-
 def _out_argument_types(script: Path) -> list[str]:
     """The ``type=`` of each ``add_argument("--out", ...)`` call in ``script``."""
     import ast
