@@ -12,6 +12,10 @@ Examples (GPU; on a CPU the trace has no device track and the script says so)::
     python benchmarks/kernel_profile.py --what sac sac.compute_dtype=bfloat16 \\
         train.update_unroll=10 --out sac_profile.json
     python benchmarks/kernel_profile.py --what fit --out fit_profile.json
+
+``--seed-vmap`` runs the one-seed program as the library did before ``vmap_seeds``:
+under a ``jax.vmap`` over a seed axis of size one (the chunk's seed vmaps, or the
+reward fit as the RL-VLM-F loop calls it per seed), for an A/B in one call.
 """
 
 from __future__ import annotations
@@ -97,11 +101,14 @@ def profile(fn, log_dir: Path) -> list[dict]:
     return read_trace(log_dir)
 
 
-def sac_chunk(overrides: dict, chunk_steps: int):
+def sac_chunk(overrides: dict, chunk_steps: int, seed_vmap: bool = False):
     """A warm, compiled SAC chunk of the ``cartpole`` preset and its update count."""
     from rlvlmf_jax import envs
     from rlvlmf_jax.run import config as cfg
-    from rlvlmf_jax.sac import Trainer, rollout
+    from rlvlmf_jax.sac import Trainer, rollout, training
+
+    if seed_vmap:  # the chunk as it was: one seed vmapped like many
+        training.vmap_seeds = lambda fn, in_axes=0: jax.vmap(fn, in_axes=in_axes)
 
     base = cfg.resolve("cartpole", "gt", "cartpole", overrides)
     train = dataclasses.replace(base.train, learning_starts=0, chunk_steps=chunk_steps,
@@ -126,8 +133,11 @@ def sac_chunk(overrides: dict, chunk_steps: int):
                            "env_steps_per_s": chunk_steps / wall}
 
 
-def reward_fit(labels: int, epochs: int):
-    """A warm, compiled reward fit (the authors' CNN, 48x48, 3 members, batch 64)."""
+def reward_fit(labels: int, epochs: int, seed_vmap: bool = False):
+    """A warm, compiled reward fit (the authors' CNN, 48x48, 3 members, batch 64);
+    with ``seed_vmap`` under a ``jax.vmap`` over one seed, as the loop once ran it."""
+    import jax.numpy as jnp
+
     from rlvlmf_jax import reward as rwd
 
     rng = np.random.default_rng(0)
@@ -136,9 +146,17 @@ def reward_fit(labels: int, epochs: int):
                                        rng.integers(0, 2, labels).astype(np.float32))
     state = rwd.create_reward_state(jax.random.key(0), (48, 48, 3))
 
+    def fit(s, d, k):
+        return rwd.fit_loop(s, d, k, jnp.int32(epochs), jnp.float32(2.0), 64)[1]
+
+    fit_jit = jax.jit(jax.vmap(fit) if seed_vmap else fit)
+    args = (state, data, jax.random.key(1))
+    if seed_vmap:
+        args = jax.tree.map(lambda x: x[None], args)
+
     def call():
-        return rwd.fit(state, data, jax.random.key(1), batch_size=64, max_epochs=epochs,
-                       acc_threshold=2.0)[1]
+        metrics = fit_jit(*args)
+        return jax.tree.map(lambda x: x[0], metrics) if seed_vmap else metrics
 
     jax.block_until_ready(call())
     t0 = time.perf_counter()
@@ -155,18 +173,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--labels", type=int, default=2000, help="fit: labelled pairs")
     p.add_argument("--epochs", type=int, default=2, help="fit: passes traced")
     p.add_argument("--top", type=int, default=25)
+    p.add_argument("--seed-vmap", action="store_true",
+                   help="one seed under jax.vmap, as before vmap_seeds (an A/B)")
     p.add_argument("--out", type=output_file, help="write the summary as JSON here")
     p.add_argument("overrides", nargs="*", help="sac: config overrides, section.key=value")
     args = p.parse_args(argv)
     from rlvlmf_jax.run import config as cfg
 
     if args.what == "sac":
-        call, updates, timing = sac_chunk(cfg.parse_overrides(args.overrides), args.chunk_steps)
+        call, updates, timing = sac_chunk(cfg.parse_overrides(args.overrides), args.chunk_steps,
+                                          args.seed_vmap)
     else:
-        call, updates, timing = reward_fit(args.labels, args.epochs)
+        call, updates, timing = reward_fit(args.labels, args.epochs, args.seed_vmap)
     with tempfile.TemporaryDirectory() as tmp:
         summary = summarise(profile(call, Path(tmp)), updates, args.top)
     result = {"device": device_name(), "what": args.what, "overrides": args.overrides,
+              "seed_vmap": args.seed_vmap,
               **timing, **summary}
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2) + "\n")

@@ -1,4 +1,5 @@
-"""Loop carries that enter a ``vmap`` already batched, so the loop body is batched once.
+"""Seed-axis batching helpers: loop carries that enter a ``vmap`` already batched (so
+the loop body is batched once), and a seed ``vmap`` that runs one seed unbatched.
 
 Under ``vmap``, ``lax.scan``, ``fori_loop`` and ``while_loop`` batch their body for the
 carries that come in batched. When a carry enters unbatched (a zero counter, say) but
@@ -11,7 +12,7 @@ MJX's 6,192-equation step instead of one).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -33,3 +34,27 @@ def batched_like(tree: Any, ref: Any) -> Any:
         return x + never.astype(x.dtype)  # jnp.where hands an empty operand back as is
 
     return jax.tree.map(tie, tree)
+
+
+def vmap_seeds(fn: Callable, in_axes: Any = 0) -> Callable:
+    """``jax.vmap(fn, in_axes)`` over a leading seed axis, except that a single seed is
+    indexed out and put back instead of vmapped.
+
+    XLA keeps a vmapped axis of size one: every matmul of the SAC update becomes a
+    batched matmul and every replay gather a gather with batching dimensions. One seed
+    is the common run, and the H100 made its bare SAC update 6% slower under a one-seed
+    vmap (``benchmarks/sac_update_ablation.py``, variants ``vmap1``). ``in_axes`` is
+    ``0`` or ``None`` per positional argument, as in ``jax.vmap``; outputs get a
+    leading axis of one either way, so callers see the same shapes."""
+    vmapped = jax.vmap(fn, in_axes=in_axes)
+
+    def call(*args):
+        axes = tuple(in_axes) if isinstance(in_axes, (tuple, list)) else (in_axes,) * len(args)
+        sizes = {x.shape[0] for a, ax in zip(args, axes) if ax is not None
+                 for x in jax.tree.leaves(a)}
+        if sizes != {1}:
+            return vmapped(*args)
+        one = [a if ax is None else jax.tree.map(lambda x: x[0], a) for a, ax in zip(args, axes)]
+        return jax.tree.map(lambda x: jnp.asarray(x)[None], fn(*one))
+
+    return call

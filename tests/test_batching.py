@@ -1,4 +1,5 @@
-"""Loops under the vmap over seeds batch their body once (rlvlmf_jax._batching).
+"""Loops under the vmap over seeds batch their body once, and one seed is not
+vmapped at all (rlvlmf_jax._batching).
 
 The checks count JAX's own ``batch_jaxpr`` calls: the same jaxpr batched twice at the
 same axis size is the fixpoint pass that a carry entering unbatched forces. That hook
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from rlvlmf_jax import envs
-from rlvlmf_jax._batching import batched_like
+from rlvlmf_jax._batching import batched_like, vmap_seeds
 from rlvlmf_jax.reward import RewardCNN, create_reward_state, make_preference_dataset, trainer
 from rlvlmf_jax.sac import learner, rollout
 
@@ -95,3 +96,32 @@ def test_reward_fit_under_the_seed_vmap_batches_each_program_once(passes):
     fit = lambda s, d, k: trainer.fit_loop(s, d, k, jnp.int32(2), jnp.float32(0.97), 4)  # noqa: E731
     jax.make_jaxpr(jax.vmap(fit))(states, datasets, jax.random.split(jax.random.key(1), 2))
     assert passes and not _repeated(passes), _repeated(passes)
+
+
+def _seed_program(params, x, scale):
+    """A matmul, a gather and a scalar: what the SAC update does per seed."""
+    rows = jnp.argsort(x[:, 0])[:2]
+    return {"y": jnp.tanh(x[rows] @ params) * scale, "n": jnp.sum(x > 0)}
+
+
+@pytest.mark.parametrize("seeds", [1, 3])
+def test_vmap_seeds_equals_jax_vmap(seeds):
+    rng = np.random.default_rng(seeds)
+    params = jnp.asarray(rng.normal(size=(seeds, 3, 4)), jnp.float32)
+    x = jnp.asarray(rng.normal(size=(seeds, 5, 3)), jnp.float32)
+    ours = vmap_seeds(_seed_program, in_axes=(0, 0, None))(params, x, 2.0)
+    ref = jax.vmap(_seed_program, in_axes=(0, 0, None))(params, x, 2.0)
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), ours) == \
+        jax.tree.map(lambda a: (a.shape, a.dtype), ref)
+    np.testing.assert_allclose(ours["y"], ref["y"], rtol=1e-6)
+    np.testing.assert_array_equal(ours["n"], ref["n"])
+
+
+def test_one_seed_compiles_without_batch_dimensions():
+    params, x = jnp.ones((1, 3, 4)), jnp.ones((1, 5, 3))
+    text = jax.jit(vmap_seeds(_seed_program, in_axes=(0, 0, None))).lower(
+        params, x, 2.0).as_text()
+    vmapped = jax.jit(jax.vmap(_seed_program, in_axes=(0, 0, None))).lower(
+        params, x, 2.0).as_text()
+    assert "batching_dims" in vmapped  # the check can see a batched matmul or gather
+    assert "batching_dims" not in text

@@ -39,6 +39,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlvlmf_jax import reward as rwd
+from rlvlmf_jax._batching import vmap_seeds
 from rlvlmf_jax.pebble import intrinsic, preferences, queries
 from rlvlmf_jax.sac import learner, replay
 from rlvlmf_jax.sac.training import SeedState, TrainConfig, TrainState
@@ -224,7 +225,7 @@ class PebbleProgram:
         replay's intrinsic rewards recomputed against it (pre-training's boundaries)."""
         keys = jax.random.split(key, state.seeds.sac.step.shape[0])
         filled = jnp.max(state.seeds.replay.size)  # one bound for all seeds: see replay.relabel
-        seeds = jax.vmap(self._refresh_seed, in_axes=(0, 0, None))(state.seeds, keys, filled)
+        seeds = vmap_seeds(self._refresh_seed, in_axes=(0, 0, None))(state.seeds, keys, filled)
         return state.replace(seeds=seeds)
 
     def _refresh_seed(self, seed: SeedState, key: jax.Array, filled: jax.Array) -> SeedState:
@@ -252,7 +253,7 @@ class PebbleProgram:
         """PEBBLE's reset after pre-training: fresh critics, targets and critic optimiser;
         from here on the chunk trains on the learned reward."""
         keys = jax.random.split(key, state.seeds.sac.step.shape[0])
-        sac = jax.vmap(self._reset_seed_critic)(state.seeds.sac, keys)
+        sac = vmap_seeds(self._reset_seed_critic)(state.seeds.sac, keys)
         return self.end_pretraining(state.replace(seeds=state.seeds.replace(sac=sac)))
 
     def end_pretraining(self, state: TrainState) -> TrainState:
@@ -272,9 +273,9 @@ class PebbleProgram:
         """Stores a session's labels, fits the ensemble, relabels the whole replay."""
         seeds = state.seeds
         keys = jax.random.split(key, seeds.sac.step.shape[0])
-        params, metrics = jax.vmap(self._fit_seed)(seeds.reward_params, pairs, keys)
+        params, metrics = vmap_seeds(self._fit_seed)(seeds.reward_params, pairs, keys)
         filled = jnp.max(seeds.replay.size)  # one bound for all seeds: see replay.relabel
-        buffers = jax.vmap(lambda b, p: replay.relabel(b, self.learned_reward, p,
+        buffers = vmap_seeds(lambda b, p: replay.relabel(b, self.learned_reward, p,
                                                        self.config.relabel_chunk, filled))(
             seeds.replay, params)
         return state.replace(seeds=seeds.replace(replay=buffers, reward_params=params)), metrics
@@ -296,7 +297,7 @@ class PebbleProgram:
 
     def queries(self, state: TrainState, key: jax.Array) -> QueryBatch:
         keys = jax.random.split(key, state.seeds.sac.step.shape[0])
-        return jax.vmap(self._seed_queries)(state.seeds, keys)
+        return vmap_seeds(self._seed_queries)(state.seeds, keys)
 
     def _seed_queries(self, seed: SeedState, key: jax.Array) -> QueryBatch:
         c, buf = self.config, seed.replay

@@ -33,6 +33,7 @@ import jax
 import numpy as np
 
 from rlvlmf_jax import multihost
+from rlvlmf_jax._batching import vmap_seeds
 from rlvlmf_jax import reward as rwd
 from rlvlmf_jax.oracle.base import Oracle
 from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram, check_schedule
@@ -127,7 +128,7 @@ class RLVLMF:
             return self.program.frame_reward(s.reward_params, frames), self.program.progress(frames)
 
         keys = jax.random.split(key, state.seeds.sac.step.shape[0])
-        return jax.vmap(seed)(state.seeds, keys)
+        return vmap_seeds(seed)(state.seeds, keys)
 
     def absorb(self, state: TrainState, pipeline: LabelPipeline, key: jax.Array,
                env_steps: int, wait: bool = False) -> tuple[TrainState, dict[str, Any]]:

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from brax.envs.base import State
 from flax import struct
 
+from rlvlmf_jax._batching import vmap_seeds
 from rlvlmf_jax._compile import jit_fast_compile
 from rlvlmf_jax.sac import learner, replay, rollout
 from rlvlmf_jax.sac.config import SACConfig
@@ -244,9 +245,9 @@ class Trainer:
         k_next, k_reset, k_act, k_update = (keys[:, i] for i in range(4))
         seeds = self._reset_finished(state.seeds.replace(key=k_next), k_reset)
         warm = state.env_steps < cfg.learning_starts
-        seeds, trans, ep = jax.vmap(self._act, in_axes=(0, 0, None))(seeds, k_act, warm)
+        seeds, trans, ep = vmap_seeds(self._act, in_axes=(0, 0, None))(seeds, k_act, warm)
         done = (trans.terminated + trans.truncated) > 0  # [S, N]
-        seeds = seeds.replace(done=done, replay=jax.vmap(replay.add)(seeds.replay, trans))
+        seeds = seeds.replace(done=done, replay=vmap_seeds(replay.add)(seeds.replay, trans))
         iteration = state.env_steps // cfg.num_envs
         do_update = ~warm & (iteration % cfg.update_every == 0)
         sac, metrics = jax.lax.cond(
@@ -272,7 +273,7 @@ class Trainer:
 
         def reset(args):
             env, ret, done, k = args
-            env = jax.vmap(lambda e, d, kk: rollout.auto_reset(self.task, e, d, kk))(
+            env = vmap_seeds(lambda e, d, kk: rollout.auto_reset(self.task, e, d, kk))(
                 env, done, k
             )
             return env, jnp.where(done, 0.0, ret)
@@ -304,7 +305,7 @@ class Trainer:
 
     def _updates(self, sac, buffer, key):
         """``updates_per_iteration`` sequential SAC updates of every seed."""
-        return jax.vmap(self._seed_updates)(sac, buffer, key)
+        return vmap_seeds(self._seed_updates)(sac, buffer, key)
 
     def _seed_updates(self, sac: learner.SACState, buffer: ReplayBuffer, key: jax.Array):
         """The iteration's updates in order. Unrolled, the gradient norms (a reduction
@@ -342,7 +343,7 @@ class Trainer:
         task = self.eval_task(initial_states)
         num_seeds = sac.step.shape[0]
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num_seeds))
-        return jax.vmap(lambda s, k: rollout.evaluate(task, s, k, episodes))(sac, keys)
+        return vmap_seeds(lambda s, k: rollout.evaluate(task, s, k, episodes))(sac, keys)
 
     def eval_task(self, initial_states: str = "random") -> Any:
         """The task evaluation episodes run on (see ``Task.evaluation_task``; an
