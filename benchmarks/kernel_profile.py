@@ -158,12 +158,15 @@ def reward_fit(labels: int, epochs: int, seed_vmap: bool = False):
         metrics = fit_jit(*args)
         return jax.tree.map(lambda x: x[0], metrics) if seed_vmap else metrics
 
+    t0 = time.perf_counter()
     jax.block_until_ready(call())
+    first_call_s = time.perf_counter() - t0  # the compile and one fit
     t0 = time.perf_counter()
     metrics = jax.block_until_ready(call())
     wall = time.perf_counter() - t0
     updates = int(metrics["reward/updates"])
-    return call, updates, {"untraced_wall_s": wall, "ms_per_update": 1e3 * wall / updates}
+    return call, updates, {"first_call_s": first_call_s, "untraced_wall_s": wall,
+                           "ms_per_update": 1e3 * wall / updates}
 
 
 def main(argv: list[str] | None = None) -> int:
