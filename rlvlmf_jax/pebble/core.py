@@ -91,6 +91,9 @@ class PebbleConfig:
     """Stored observations the k-NN reward compares against."""
     relabel_chunk: int = 1024
     """Frames rendered and scored at a time when relabelling the replay."""
+    precompile: bool = True
+    """Compile the programs between chunks (refresh, queries, fit and relabel, critic
+    reset) on background threads while the first chunks run (one device only)."""
     feedback: str = "preference"
     """preference (RL-VLM-F: which of two images is better, Bradley-Terry) or score
     (the VLM-Score baseline: a 0-1 score per image, MSE; see pebble.scores)."""

@@ -25,6 +25,7 @@ never stopped.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import time
 from typing import Any
@@ -32,12 +33,13 @@ from typing import Any
 import jax
 import numpy as np
 
-from rlvlmf_jax import multihost
-from rlvlmf_jax._batching import vmap_seeds
+from rlvlmf_jax import errors, multihost
 from rlvlmf_jax import reward as rwd
+from rlvlmf_jax._batching import vmap_seeds
 from rlvlmf_jax.oracle.base import Oracle
 from rlvlmf_jax.pebble.core import PebbleConfig, PebbleProgram, check_schedule
 from rlvlmf_jax.pebble.labelling import LabelPipeline
+from rlvlmf_jax.pebble.preferences import LabelledPairs
 from rlvlmf_jax.pebble.scores import ScorePipeline, ScoreProgram
 from rlvlmf_jax.sac.config import SACConfig
 from rlvlmf_jax.sac.divergence import DivergenceWatch
@@ -118,6 +120,36 @@ class RLVLMF:
         if progress is not None:
             pipe.sent_per_seed = progress.labels_sent  # a resumed run's spent budget
         return pipe
+
+    def precompile(self, state: TrainState) -> concurrent.futures.Executor | None:
+        """Starts compiling the programs that run between chunks (the intrinsic refresh,
+        the queries, the fit with its relabel, the critic reset, the alignment) on
+        background threads, so that their compiles overlap the first chunk's instead of
+        stopping the run at the boundaries that first call them: on an H200 those
+        boundaries held 71 s of a 1M-step run's 143 s of start-up
+        (``benchmarks/RESULTS.md``). The jitted functions then find the executables in
+        JAX's compile cache and only retrace. Returns the pool, for the caller to shut
+        down; ``None`` over several devices, where the arguments' shardings are the
+        run's to choose, or with ``pebble.precompile`` off. A compile that fails here
+        is noted and left to the call."""
+        if jax.device_count() > 1 or not self.config.precompile:
+            return None
+        state = _abstract(state)
+        key = _abstract(jax.random.fold_in(jax.random.PRNGKey(0), 0))
+        shown = jax.eval_shape(self.queries, state, key)  # frames as the queries make them
+        seeds, m = shown.progress_0.shape[:2]
+        label = (seeds, m, 2) if self.config.feedback == "score" else (seeds, m)
+        pairs = LabelledPairs(
+            shown.frames_0, shown.frames_1, jax.ShapeDtypeStruct(label, np.float32),
+            *(jax.ShapeDtypeStruct((seeds, m), t) for t in (np.float32, np.float32, bool)))
+        jobs = [(self.refresh, (state, key)), (self.queries, (state, key)),
+                (self.learn, (state, pairs, key)), (self.reset_critic, (state, key)),
+                (self.alignment, (state, key))]
+        pool = concurrent.futures.ThreadPoolExecutor(max_workers=2,
+                                                     thread_name_prefix="precompile")
+        for fn, args in jobs:
+            pool.submit(_compile_quietly, fn, args)
+        return pool
 
     def _alignment(self, state: TrainState, key: jax.Array):
         """Learned reward and GT progress of random stored frames, per seed."""
@@ -203,6 +235,7 @@ class RLVLMF:
         history: list[dict[str, Any]] = []
         watch = DivergenceWatch(seeds)
         bar = progress_bar_for(steps, progress_bar)
+        precompiling = self.precompile(state)
         try:
             while progress.env_steps < steps:
                 state, metrics = self.advance(state, progress, pipeline, k_loop, steps)
@@ -216,10 +249,33 @@ class RLVLMF:
             state, _ = self.absorb(state, pipeline, k_loop, progress.env_steps, wait=True)
             final_eval = self.evaluate(state, jax.random.fold_in(key, 1), eval_episodes)
         finally:
+            if precompiling is not None:
+                precompiling.shutdown(wait=False, cancel_futures=True)
             bar.close()
             pipeline.close()
         return RLVLMFResult(state, history, final_eval, dict(pipeline.stats()),
                             time.perf_counter() - t_start)
+
+
+def _abstract(tree: Any) -> Any:
+    """Shapes and dtypes of ``tree``, and the sharding of each leaf committed to one.
+
+    An uncommitted array (what ``jit`` hands back from uncommitted inputs, the usual
+    one-device run) lowers without a sharding, a committed one (restored from a
+    checkpoint) with its own; a mismatch would compile a program no call uses."""
+    def one(x):
+        committed = getattr(x, "_committed", False)
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding if committed else None)
+
+    return jax.tree.map(one, tree)
+
+
+def _compile_quietly(fn: Any, args: tuple) -> None:
+    try:
+        fn.lower(*args).compile()
+    except Exception as err:  # the run's own call compiles it again and raises
+        errors.note(f"warning: precompiling {getattr(fn, '__name__', fn)} failed "
+                    f"({type(err).__name__}: {err}); it compiles when first called")
 
 
 _SUMMED_OVER_FITS = ("reward/epochs", "reward/updates", "reward/sessions_learned")

@@ -99,6 +99,7 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     watch = DivergenceWatch.resumed(config.seeds, meta)
     final_eval: dict[str, np.ndarray] = {}
     chunks, first_chunk_s = 0, None
+    precompiling = algo.precompile(state)
     try:
         while progress.env_steps < config.steps and (max_chunks is None or chunks < max_chunks):
             t0 = time.perf_counter()
@@ -140,6 +141,8 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
                                          progress_span(config.oracle, algo.task))
             logger.log(progress.env_steps, {}, analysis)
     finally:
+        if precompiling is not None:
+            precompiling.shutdown(wait=False, cancel_futures=True)
         bar.close()
         logger.close()
         ckpt.close()
