@@ -52,8 +52,8 @@ def _toy_loop() -> RLVLMF:
 
 def test_precompiled_programs_compile_once(backend_compiles):
     algo = _toy_loop()
-    state, _ = algo.init(jax.random.PRNGKey(0), 1)
-    pool = algo.precompile(state)
+    state, progress = algo.init(jax.random.PRNGKey(0), 1)
+    pool = algo.precompile(state, progress)
     pool.shutdown(wait=True)
     assert len(backend_compiles) >= 5  # refresh, queries, learn, reset, alignment
     backend_compiles.clear()
@@ -74,3 +74,27 @@ def test_precompiled_programs_compile_once(backend_compiles):
     fresh = time.time_ns() * 1.0  # a program no cache can hold: the check sees compiles
     jax.block_until_ready(jax.jit(lambda x: x * fresh)(ones))
     assert "jit(<lambda>)" in backend_compiles
+
+
+def test_only_the_programs_a_run_still_calls_are_compiled_ahead(monkeypatch):
+    from rlvlmf_jax.pebble import loop
+
+    algo = _toy_loop()
+    state, progress = algo.init(jax.random.PRNGKey(0), 1)
+    compiled = []
+    monkeypatch.setattr(loop, "_compile_quietly", lambda fn, args: compiled.append(fn))
+
+    def ahead(**where):
+        compiled.clear()
+        pool = algo.precompile(state, dataclasses.replace(progress, **where))
+        if pool is not None:
+            pool.shutdown(wait=True)
+        return set(compiled)
+
+    pretraining = {algo.refresh, algo.reset_critic}
+    sessions = {algo.queries, algo.learn, algo.alignment}
+    assert ahead() == pretraining | sessions
+    assert ahead(critic_reset=True) == sessions  # resumed after the reset
+    assert ahead(critic_reset=True, labels_sent=8) == set()  # and the budget spent
+    algo.config = dataclasses.replace(algo.config, precompile=False)
+    assert algo.precompile(state, progress) is None

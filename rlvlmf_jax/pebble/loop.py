@@ -121,10 +121,12 @@ class RLVLMF:
             pipe.sent_per_seed = progress.labels_sent  # a resumed run's spent budget
         return pipe
 
-    def precompile(self, state: TrainState) -> concurrent.futures.Executor | None:
-        """Starts compiling the programs that run between chunks (the intrinsic refresh,
-        the queries, the fit with its relabel, the critic reset, the alignment) on
-        background threads, so that their compiles overlap the first chunk's instead of
+    def precompile(self, state: TrainState,
+                   progress: LoopProgress) -> concurrent.futures.Executor | None:
+        """Starts compiling the programs that run between chunks and that a run at
+        ``progress`` has still to call (the intrinsic refresh and critic reset until
+        the reset; the queries, the fit with its relabel and the alignment until the
+        budget is spent) on background threads, so that their compiles overlap the first chunk's instead of
         stopping the run at the boundaries that first call them: on an H200 those
         boundaries held 71 s of a 1M-step run's 143 s of start-up
         (``benchmarks/RESULTS.md``). The jitted functions then find the executables in
@@ -136,15 +138,20 @@ class RLVLMF:
             return None
         state = _abstract(state)
         key = _abstract(jax.random.fold_in(jax.random.PRNGKey(0), 0))
-        shown = jax.eval_shape(self.queries, state, key)  # frames as the queries make them
-        seeds, m = shown.progress_0.shape[:2]
-        label = (seeds, m, 2) if self.config.feedback == "score" else (seeds, m)
-        pairs = LabelledPairs(
-            shown.frames_0, shown.frames_1, jax.ShapeDtypeStruct(label, np.float32),
-            *(jax.ShapeDtypeStruct((seeds, m), t) for t in (np.float32, np.float32, bool)))
-        jobs = [(self.refresh, (state, key)), (self.queries, (state, key)),
-                (self.learn, (state, pairs, key)), (self.reset_critic, (state, key)),
-                (self.alignment, (state, key))]
+        jobs = []
+        if not progress.critic_reset:
+            jobs += [(self.refresh, (state, key)), (self.reset_critic, (state, key))]
+        if progress.labels_sent < self.config.budget:
+            shown = jax.eval_shape(self.queries, state, key)  # frames as queries make them
+            seeds, m = shown.progress_0.shape[:2]
+            label = (seeds, m, 2) if self.config.feedback == "score" else (seeds, m)
+            pairs = LabelledPairs(
+                shown.frames_0, shown.frames_1, jax.ShapeDtypeStruct(label, np.float32),
+                *(jax.ShapeDtypeStruct((seeds, m), t) for t in (np.float32, np.float32, bool)))
+            jobs += [(self.queries, (state, key)), (self.learn, (state, pairs, key)),
+                     (self.alignment, (state, key))]
+        if not jobs:
+            return None
         pool = concurrent.futures.ThreadPoolExecutor(max_workers=2,
                                                      thread_name_prefix="precompile")
         for fn, args in jobs:
@@ -235,7 +242,7 @@ class RLVLMF:
         history: list[dict[str, Any]] = []
         watch = DivergenceWatch(seeds)
         bar = progress_bar_for(steps, progress_bar)
-        precompiling = self.precompile(state)
+        precompiling = self.precompile(state, progress)
         try:
             while progress.env_steps < steps:
                 state, metrics = self.advance(state, progress, pipeline, k_loop, steps)
