@@ -42,8 +42,8 @@ def vmap_seeds(fn: Callable, in_axes: Any = 0) -> Callable:
 
     XLA keeps a vmapped axis of size one: every matmul of the SAC update becomes a
     batched matmul and every replay gather a gather with batching dimensions. One seed
-    is the common run, and the H100 made its bare SAC update 6% slower under a one-seed
-    vmap (``benchmarks/sac_update_ablation.py``, variants ``vmap1``). ``in_axes`` is
+    is the common run, and on an H100 the one-seed vmap cost the SAC chunk 5% and the
+    reward fit's update 29% (``benchmarks/RESULTS.md``, "One seed without a vmap"). ``in_axes`` is
     ``0`` or ``None`` per positional argument, as in ``jax.vmap``; outputs get a
     leading axis of one either way, so callers see the same shapes."""
     vmapped = jax.vmap(fn, in_axes=in_axes)

@@ -123,14 +123,14 @@ class RLVLMF:
 
     def precompile(self, state: TrainState,
                    progress: LoopProgress) -> concurrent.futures.Executor | None:
-        """Starts compiling the programs that run between chunks and that a run at
-        ``progress`` has still to call (the intrinsic refresh and critic reset until
-        the reset; the queries, the fit with its relabel and the alignment until the
-        budget is spent) on background threads, so that their compiles overlap the first chunk's instead of
-        stopping the run at the boundaries that first call them: on an H200 those
-        boundaries held 71 s of a 1M-step run's 143 s of start-up
-        (``benchmarks/RESULTS.md``). The jitted functions then find the executables in
-        JAX's compile cache and only retrace. Returns the pool, for the caller to shut
+        """Starts compiling, on background threads, the programs between chunks that a
+        run at ``progress`` has still to call: the intrinsic refresh and the critic
+        reset until the reset; the queries, the fit with its relabel and the alignment
+        until the budget is spent. Their compiles then overlap the first chunk's
+        instead of stopping the run at the boundaries that first call them (on an
+        H200 those held 71 s of a 1M-step run's 143 s of start-up; on an H100 this
+        took 27 s off it, ``benchmarks/RESULTS.md``). The jitted functions find the
+        executables in JAX's compile cache and only retrace. Returns the pool, for the caller to shut
         down; ``None`` over several devices, where the arguments' shardings are the
         run's to choose, or with ``pebble.precompile`` off. A compile that fails here
         is noted and left to the call."""
@@ -271,7 +271,7 @@ def _abstract(tree: Any) -> Any:
     one-device run) lowers without a sharding, a committed one (restored from a
     checkpoint) with its own; a mismatch would compile a program no call uses."""
     def one(x):
-        committed = getattr(x, "_committed", False)
+        committed = getattr(x, "committed", False)
         return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding if committed else None)
 
     return jax.tree.map(one, tree)
