@@ -47,6 +47,21 @@ def test_watch_says_once_per_seed_and_stops_when_none_is_left():
     assert divergence.DivergenceWatch(3).summary() == {}
 
 
+def test_a_mean_q_no_bounded_reward_can_reach_is_said_once_per_seed():
+    """Rewards within +-1 at discount 0.99 reach at most +-100; twice that is out."""
+    said = []
+    watch = divergence.DivergenceWatch(3, log=said.append)
+    watch.check_q(np.array([150.0, -199.0, np.nan]), 1.0, 0.99, 1000)  # soft-Q slack
+    assert said == [] and watch.summary() == {}
+    watch.check_q(np.array([228.0, -1872.0, np.nan]), 1.0, 0.99, 2000)
+    watch.check_q(np.array([300.0, -3000.0, 250.0]), 1.0, 0.99, 3000)
+    assert [line.split(":")[1] for line in said] == [" seed 0", " seed 1", " seed 2"]
+    assert "-1,872.0 at step 2000" in said[1] and "+-100" in said[1]
+    assert watch.summary() == {"q_beyond_reach_at_step": [2000, 2000, 3000]}
+    watch.check_q(np.array([1e6]), 1.0, 1.0, 4000)  # undiscounted: no bound to check
+    assert len(said) == 3
+
+
 def _diverge(seeds_bad):
     """``finite_per_seed`` as if the seeds in ``seeds_bad`` had diverged."""
     real = divergence.finite_per_seed
@@ -172,3 +187,20 @@ def test_the_sweep_table_says_how_many_seeds_its_mean_left_out(tmp_path):
     row.update(task="cartpole", method="gt-dense", status="done")
     table = sweep_report.markdown_table([row])
     assert "| -5 ± - | 2 (1 diverged) | 80 |" in table, table
+
+
+def test_the_learned_loop_checks_q_from_the_critic_reset_on():
+    from rlvlmf_jax.pebble.loop import LoopProgress, RLVLMF
+    from rlvlmf_jax.sac.config import SACConfig
+
+    algo = object.__new__(RLVLMF)  # only what check_q reads
+    algo.program = types.SimpleNamespace(reward_bound=1.0)
+    algo.trainer = types.SimpleNamespace(sac_config=SACConfig(discount=0.99))
+    said = []
+    watch = divergence.DivergenceWatch(1, log=said.append)
+    metrics = {"critic/q": np.array([5000.0])}
+    algo.check_q(watch, metrics, LoopProgress(env_steps=100, critic_reset=False))
+    assert said == []  # pre-training's k-NN reward has no bound
+    algo.check_q(watch, {}, LoopProgress(env_steps=150, critic_reset=True))  # no update ran
+    algo.check_q(watch, metrics, LoopProgress(env_steps=200, critic_reset=True))
+    assert len(said) == 1 and "5,000.0 at step 200" in said[0]

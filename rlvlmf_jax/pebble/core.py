@@ -175,6 +175,8 @@ class QueryBatch(struct.PyTreeNode):
 class PebbleProgram:
     """The RL-VLM-F functions for one task and configuration (see the module doc)."""
 
+    reward_bound = 1.0  # the learned reward: an ensemble mean of tanh outputs
+
     def __init__(self, task: Any, config: PebbleConfig, buffer_capacity: int):
         config.validate()
         self.task, self.config = task, config

@@ -224,6 +224,14 @@ class RLVLMF:
         metrics["time/chunk_s"] = chunk_s
         return state, metrics
 
+    def check_q(self, watch: DivergenceWatch, metrics: dict[str, Any],
+                progress: LoopProgress) -> None:
+        """Has ``watch`` note a critic whose mean Q no learned reward can reach (from
+        the critic reset on; pre-training's k-NN reward has no bound)."""
+        if progress.critic_reset and "critic/q" in metrics:
+            watch.check_q(metrics["critic/q"], self.program.reward_bound,
+                          self.trainer.sac_config.discount, progress.env_steps)
+
     def evaluate(self, state: TrainState, key: jax.Array, episodes: int,
                  initial_states: str = "random") -> dict[str, np.ndarray]:
         return multihost.to_host(
@@ -248,6 +256,7 @@ class RLVLMF:
                 state, metrics = self.advance(state, progress, pipeline, k_loop, steps)
                 history.append({"step": progress.env_steps, **metrics})
                 watch.check(state.seeds.sac, progress.env_steps)  # raises: none left
+                self.check_q(watch, metrics, progress)
                 if logger is not None:
                     logger.log(progress.env_steps, metrics)
                 bar.update(self.train_config.chunk_steps)

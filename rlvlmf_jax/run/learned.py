@@ -124,6 +124,7 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
             per_seed, run_wide = _split(metrics)
             logger.log(progress.env_steps, per_seed, {**run_wide, **scalars})
             watch.check(state.seeds.sac, progress.env_steps)  # raises when every seed diverged
+            algo.check_q(watch, metrics, progress)
             if save:
                 ckpt.save(progress.env_steps, state, {"loop": progress.to_dict(),
                                                       "teacher_rng": teachers.random_state(oracle),

@@ -16,6 +16,13 @@ same steps bit for bit (and may change only ``steps``, ``eval.*``, ``log.*``), s
 would diverge again: the messages advise a new run with lower learning rates, or a
 resume with ``--steps`` at that checkpoint's step to keep (evaluate, summarise) the
 finite part.
+
+A critic can also diverge while its parameters stay finite. Where the rewards are
+bounded -- the learned reward is an ensemble mean of ``tanh`` outputs, within [-1, 1] --
+no discounted return leaves ``[-r, r] / (1 - gamma)``, and a mean Q twice beyond that
+cannot be explained by the entropy terms of soft Q either. :meth:`DivergenceWatch.check_q`
+says so once per seed and records the step (``q_beyond_reach_at_step`` in the
+summary); the run goes on, since such a critic can still come back.
 """
 
 from __future__ import annotations
@@ -56,6 +63,7 @@ class DivergenceWatch:
             raise ValueError(f"a divergence record of {len(record)} seeds for a run of {seeds}")
         self.seeds = seeds
         self.at_step: dict[int, int] = {s: int(v) for s, v in enumerate(record) if v is not None}
+        self.q_beyond_reach: dict[int, int] = {}
         self._log = log or note
 
     @classmethod
@@ -84,8 +92,28 @@ class DivergenceWatch:
                 "or --resume with --steps at the last checkpoint's step to keep only the "
                 "finite part (a resume replays the same steps and would diverge again)")
 
+    def check_q(self, q_mean: Any, reward_bound: float, discount: float,
+                env_steps: int) -> None:
+        """Notes, once per seed, a chunk's mean Q (``critic/q``, ``[S]``; NaN where no
+        update ran) beyond twice the reach of rewards within ``+-reward_bound``."""
+        if discount >= 1.0:  # undiscounted: no bound without the horizon
+            return
+        reach = reward_bound / (1.0 - discount)
+        for seed, q in enumerate(np.asarray(q_mean, np.float64).reshape(-1).tolist()):
+            if abs(q) > 2 * reach and seed not in self.q_beyond_reach:  # NaN compares False
+                self.q_beyond_reach[seed] = env_steps
+                self._log(f"warning: seed {seed}: the critic's mean Q is {q:,.1f} at step "
+                          f"{env_steps}, where no return can pass +-{reach:g} (rewards within "
+                          f"+-{reward_bound:g}, discount {discount:g}): the critic is "
+                          f"diverging; if it does not come back, retry with {_LOWER_LR}")
+
     def summary(self) -> dict[str, Any]:
-        """``{"diverged_at_step": [step or None per seed]}``, or ``{}`` if none did."""
-        if not self.at_step:
-            return {}
-        return {"diverged_at_step": [self.at_step.get(s) for s in range(self.seeds)]}
+        """``{"diverged_at_step": [step or None per seed]}`` if a seed diverged, and
+        ``"q_beyond_reach_at_step"`` likewise; ``{}`` if neither happened."""
+        out = {}
+        if self.at_step:
+            out["diverged_at_step"] = [self.at_step.get(s) for s in range(self.seeds)]
+        if self.q_beyond_reach:
+            out["q_beyond_reach_at_step"] = [self.q_beyond_reach.get(s)
+                                             for s in range(self.seeds)]
+        return out
