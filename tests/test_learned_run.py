@@ -173,6 +173,9 @@ def test_resuming_a_finished_learned_run_keeps_its_final_evaluation(tmp_path, mo
         def advance(self, *args):
             raise AssertionError("a finished run trains no chunk")
 
+        def precompile(self, got, progress, steps):
+            assert progress.env_steps == steps == 400  # which compiles nothing ahead
+
         def evaluate(self, got, key, episodes, initial_states):
             assert got is state
             asked.append(np.asarray(key))

@@ -53,7 +53,7 @@ def _toy_loop() -> RLVLMF:
 def test_precompiled_programs_compile_once(backend_compiles):
     algo = _toy_loop()
     state, progress = algo.init(jax.random.PRNGKey(0), 1)
-    pool = algo.precompile(state, progress)
+    pool = algo.precompile(state, progress, 200)
     pool.shutdown(wait=True)
     assert len(backend_compiles) >= 5  # refresh, queries, learn, reset, alignment
     backend_compiles.clear()
@@ -84,17 +84,20 @@ def test_only_the_programs_a_run_still_calls_are_compiled_ahead(monkeypatch):
     compiled = []
     monkeypatch.setattr(loop, "_compile_quietly", lambda fn, args: compiled.append(fn))
 
-    def ahead(**where):
+    def ahead(steps=200, **where):
         compiled.clear()
-        pool = algo.precompile(state, dataclasses.replace(progress, **where))
+        pool = algo.precompile(state, dataclasses.replace(progress, **where), steps)
         if pool is not None:
             pool.shutdown(wait=True)
         return set(compiled)
 
-    pretraining = {algo.refresh, algo.reset_critic}
     sessions = {algo.queries, algo.learn, algo.alignment}
-    assert ahead() == pretraining | sessions
-    assert ahead(critic_reset=True) == sessions  # resumed after the reset
-    assert ahead(critic_reset=True, labels_sent=8) == set()  # and the budget spent
+    assert algo.pretrain_end == 40 and progress.next_session == 40
+    assert ahead() == {algo.refresh, algo.reset_critic} | sessions
+    assert ahead(steps=40) == {algo.refresh}  # the run ends as pre-training does
+    assert ahead(critic_reset=True, env_steps=60, next_session=80) == sessions  # resumed
+    assert ahead(steps=80, critic_reset=True, env_steps=60, next_session=80) == set()
+    assert ahead(critic_reset=True, env_steps=60, labels_sent=8) == set()  # budget spent
+    assert ahead(env_steps=200) == set()  # a finished run, resumed
     algo.config = dataclasses.replace(algo.config, precompile=False)
-    assert algo.precompile(state, progress) is None
+    assert algo.precompile(state, progress, 200) is None

@@ -121,27 +121,31 @@ class RLVLMF:
             pipe.sent_per_seed = progress.labels_sent  # a resumed run's spent budget
         return pipe
 
-    def precompile(self, state: TrainState,
-                   progress: LoopProgress) -> concurrent.futures.Executor | None:
+    def precompile(self, state: TrainState, progress: LoopProgress,
+                   steps: int) -> concurrent.futures.Executor | None:
         """Starts compiling, on background threads, the programs between chunks that a
-        run at ``progress`` has still to call: the intrinsic refresh and the critic
-        reset until the reset; the queries, the fit with its relabel and the alignment
-        until the budget is spent. Their compiles then overlap the first chunk's
-        instead of stopping the run at the boundaries that first call them (on an
-        H200 those held 71 s of a 1M-step run's 143 s of start-up; on an H100 this
-        took 27 s off it, ``benchmarks/RESULTS.md``). The jitted functions find the
-        executables in JAX's compile cache and only retrace. Returns the pool, for the caller to shut
-        down; ``None`` over several devices, where the arguments' shardings are the
-        run's to choose, or with ``pebble.precompile`` off. A compile that fails here
-        is noted and left to the call."""
-        if jax.device_count() > 1 or not self.config.precompile:
+        run at ``progress`` has still to call before ``steps``: the intrinsic refresh
+        while pre-training, the critic reset if the run gets past pre-training, and
+        the queries, the fit with its relabel and the alignment if a session is still
+        to come. Their compiles then overlap the first chunk's instead of stopping the
+        run at the boundaries that first call them (on an H200 those held 71 s of a
+        1M-step run's 143 s of start-up; on an H100 this took 27 s off it,
+        ``benchmarks/RESULTS.md``). The jitted functions find the executables in JAX's
+        compile cache and only retrace. Returns the pool, for the caller to shut down;
+        ``None`` if there is nothing to compile, over several devices (where the
+        arguments' shardings are the run's to choose), or with ``pebble.precompile``
+        off. A compile that fails here is noted and left to the call."""
+        if (jax.device_count() > 1 or not self.config.precompile
+                or progress.env_steps >= steps):
             return None
         state = _abstract(state)
         key = _abstract(jax.random.fold_in(jax.random.PRNGKey(0), 0))
         jobs = []
         if not progress.critic_reset:
-            jobs += [(self.refresh, (state, key)), (self.reset_critic, (state, key))]
-        if progress.labels_sent < self.config.budget:
+            jobs.append((self.refresh, (state, key)))
+            if steps > self.pretrain_end:
+                jobs.append((self.reset_critic, (state, key)))
+        if progress.next_session < steps and progress.labels_sent < self.config.budget:
             shown = jax.eval_shape(self.queries, state, key)  # frames as queries make them
             seeds, m = shown.progress_0.shape[:2]
             label = (seeds, m, 2) if self.config.feedback == "score" else (seeds, m)
@@ -250,7 +254,7 @@ class RLVLMF:
         history: list[dict[str, Any]] = []
         watch = DivergenceWatch(seeds)
         bar = progress_bar_for(steps, progress_bar)
-        precompiling = self.precompile(state, progress)
+        precompiling = self.precompile(state, progress, steps)
         try:
             while progress.env_steps < steps:
                 state, metrics = self.advance(state, progress, pipeline, k_loop, steps)

@@ -99,8 +99,7 @@ def train_learned(config: cfg.RunConfig, run_dir: Path | str, *, resume: bool = 
     watch = DivergenceWatch.resumed(config.seeds, meta)
     final_eval: dict[str, np.ndarray] = {}
     chunks, first_chunk_s = 0, None
-    precompiling = (algo.precompile(state, progress) if progress.env_steps < config.steps
-                    else None)  # a finished run, resumed, runs no chunk
+    precompiling = algo.precompile(state, progress, config.steps)
     try:
         while progress.env_steps < config.steps and (max_chunks is None or chunks < max_chunks):
             t0 = time.perf_counter()
