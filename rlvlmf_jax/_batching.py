@@ -43,13 +43,14 @@ def vmap_seeds(fn: Callable, in_axes: Any = 0) -> Callable:
     XLA keeps a vmapped axis of size one: every matmul of the SAC update becomes a
     batched matmul and every replay gather a gather with batching dimensions. One seed
     is the common run, and on an H100 the one-seed vmap cost the SAC chunk 5% and the
-    reward fit's update 29% (``benchmarks/RESULTS.md``, "One seed without a vmap"). ``in_axes`` is
-    ``0`` or ``None`` per positional argument, as in ``jax.vmap``; outputs get a
-    leading axis of one either way, so callers see the same shapes."""
+    reward fit's update 29% (``benchmarks/RESULTS.md``, "One seed without a vmap").
+    ``in_axes`` is ``0`` or ``None`` per positional argument, as in ``jax.vmap``;
+    outputs get a leading axis of one either way, so callers see the same shapes."""
     vmapped = jax.vmap(fn, in_axes=in_axes)
+    per_arg = isinstance(in_axes, (tuple, list))
 
     def call(*args):
-        axes = tuple(in_axes) if isinstance(in_axes, (tuple, list)) else (in_axes,) * len(args)
+        axes = tuple(in_axes) if per_arg else (in_axes,) * len(args)
         sizes = {x.shape[0] for a, ax in zip(args, axes) if ax is not None
                  for x in jax.tree.leaves(a)}
         if sizes != {1}:

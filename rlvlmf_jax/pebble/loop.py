@@ -140,27 +140,33 @@ class RLVLMF:
             return None
         state = _abstract(state)
         key = _abstract(jax.random.fold_in(jax.random.PRNGKey(0), 0))
-        jobs = []
+        plain = lambda: (state, key)  # noqa: E731  (most programs take these two)
+        jobs = []  # (program, what makes its example arguments, on the worker)
         if not progress.critic_reset:
-            jobs.append((self.refresh, (state, key)))
+            jobs.append((self.refresh, plain))
             if steps > self.pretrain_end:
-                jobs.append((self.reset_critic, (state, key)))
+                jobs.append((self.reset_critic, plain))
         if progress.next_session < steps and progress.labels_sent < self.config.budget:
-            shown = jax.eval_shape(self.queries, state, key)  # frames as queries make them
-            seeds, m = shown.progress_0.shape[:2]
-            label = (seeds, m, 2) if self.config.feedback == "score" else (seeds, m)
-            pairs = LabelledPairs(
-                shown.frames_0, shown.frames_1, jax.ShapeDtypeStruct(label, np.float32),
-                *(jax.ShapeDtypeStruct((seeds, m), t) for t in (np.float32, np.float32, bool)))
-            jobs += [(self.queries, (state, key)), (self.learn, (state, pairs, key)),
-                     (self.alignment, (state, key))]
+            jobs += [(self.queries, plain),
+                     (self.learn, lambda: (state, self._example_pairs(state, key), key)),
+                     (self.alignment, plain)]
         if not jobs:
             return None
         pool = concurrent.futures.ThreadPoolExecutor(max_workers=2,
                                                      thread_name_prefix="precompile")
-        for fn, args in jobs:
-            pool.submit(_compile_quietly, fn, args)
+        for fn, make_args in jobs:
+            pool.submit(_compile_quietly, fn, make_args)
         return pool
+
+    def _example_pairs(self, state: Any, key: Any) -> LabelledPairs:
+        """The shapes of a session's labels as the pipeline hands them to ``learn``:
+        the queries' frames, and host arrays of labels, progress and mask."""
+        shown = jax.eval_shape(self.queries, state, key)
+        seeds, m = shown.progress_0.shape[:2]
+        label = (seeds, m, 2) if self.config.feedback == "score" else (seeds, m)
+        return LabelledPairs(
+            shown.frames_0, shown.frames_1, jax.ShapeDtypeStruct(label, np.float32),
+            *(jax.ShapeDtypeStruct((seeds, m), t) for t in (np.float32, np.float32, bool)))
 
     def _alignment(self, state: TrainState, key: jax.Array):
         """Learned reward and GT progress of random stored frames, per seed."""
@@ -290,9 +296,9 @@ def _abstract(tree: Any) -> Any:
     return jax.tree.map(one, tree)
 
 
-def _compile_quietly(fn: Any, args: tuple) -> None:
+def _compile_quietly(fn: Any, make_args: Any) -> None:
     try:
-        fn.lower(*args).compile()
+        fn.lower(*make_args()).compile()
     except Exception as err:  # the run's own call compiles it again and raises
         errors.note(f"warning: precompiling {getattr(fn, '__name__', fn)} failed "
                     f"({type(err).__name__}: {err}); it compiles when first called")
