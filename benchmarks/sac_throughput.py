@@ -10,9 +10,10 @@ over seeds, and the same per seed.
 End-to-end mode (``--e2e``): a whole ``rlvlmf train`` run (the host loop with
 evaluation, logging and checkpoints) of ``--steps`` steps per seed, reporting
 wall time, compile time and the final deterministic evaluation, and where the wall went:
-the chunks alone (``chunks_s``, and the env steps/s they make), the evaluations with
-their compile (``evals_s``), and the rest (``other_s``: start-up, checkpoints, the host loop
-between chunks).
+start-up to the chunk's compile (``startup_s``: set-up and the initial state), the
+chunk's compile (``compile_s``), the chunks alone (``chunks_s``, and the env steps/s they
+make), the evaluations with their compile (``evals_s``), and the rest (``other_s``: the
+final checkpoint and summary, the host loop's ends).
 
 Examples::
 
@@ -129,15 +130,17 @@ def run_e2e(args, base: cfg.RunConfig) -> list[dict]:
             result = loop.train(config, Path(tmp) / "run")
             wall = time.perf_counter() - t0
             records = read(Path(tmp) / "run" / "metrics.jsonl")
-        # Where the wall went: the chunks alone, the evaluations (their first compile
-        # included), and the rest (start-up, checkpoints, the host loop between chunks).
+        # Where the wall went: start-up (set-up and the initial state, its compile
+        # included), the chunk's compile, the chunks alone, the evaluations (their first
+        # compile included), and the rest (the final checkpoint, the host loop's ends).
         chunks = sum(r.get("time/chunk_s") or 0.0 for r in records)
         evals = sum(r.get("time/eval_s") or 0.0 for r in records)
         row = {"seeds": s, "steps_per_seed": config.steps, "num_envs": config.train.num_envs,
                "updates_per_step": config.train.updates_per_step, "wall_s": round(wall, 1),
+               "startup_s": round(result.startup_s, 1),
                "compile_s": round(result.compile_s, 1), "chunks_s": round(chunks, 1),
                "evals_s": round(evals, 1),
-               "other_s": round(wall - result.compile_s - chunks - evals, 1),
+               "other_s": round(wall - result.startup_s - result.compile_s - chunks - evals, 1),
                "env_steps_per_s_end_to_end": s * config.steps / wall,
                "env_steps_per_s_chunks": s * config.steps / max(chunks, 1e-9)}
         for key, values in result.final_eval.items():

@@ -47,8 +47,9 @@ class RunResult:
     state: TrainState
     final_eval: dict[str, np.ndarray]  # [S] per metric
     wall_s: float  # this call, compile included
-    compile_s: float
+    compile_s: float  # the training chunk's
     env_steps: int
+    startup_s: float = 0.0  # from the call to the chunk's compile: set-up, restore, init
 
 
 def make_trainer(config: cfg.RunConfig, task: Any | None = None) -> Trainer:
@@ -190,6 +191,7 @@ def train(
     logger = open_logger(run_dir, config.log.tensorboard, resume_step=env_steps if resume else None)
 
     t0 = time.perf_counter()
+    startup_s = t0 - t_start
     chunk = trainer.compiled_chunk(state)
     compile_s = time.perf_counter() - t0
     evaluate = trainer.evaluate_jit
@@ -253,8 +255,9 @@ def train(
     wall_s = time.perf_counter() - t_start
     if env_steps >= config.steps:
         _write_summary(run_dir, final_eval, wall_s, compile_s, env_steps,
-                       {"seeds_on": sharding.describe(state), **watch.summary()})
-    return RunResult(run_dir, state, final_eval, wall_s, compile_s, env_steps)
+                       {"startup_s": startup_s, "seeds_on": sharding.describe(state),
+                        **watch.summary()})
+    return RunResult(run_dir, state, final_eval, wall_s, compile_s, env_steps, startup_s)
 
 
 def check_not_past(config: cfg.RunConfig, run_dir: Path) -> None:
