@@ -32,14 +32,18 @@ def orthonormal_columns(a: jax.Array) -> jax.Array:
     Pure ``jnp`` on purpose: XLA's CPU backend runs a batched ``jnp.linalg.qr`` as a
     LAPACK call that fans its batch out over the intra-op thread pool and waits; two
     such calls at once (actor and critic init under ``vmap``) can leave every pool
-    thread waiting on work queued behind them -- a hang seen on a 2-core machine."""
+    thread waiting on work queued behind them -- a hang seen on a 2-core machine.
+
+    The projection is written ``v @ done``, not ``done.T @ v``: the same product, but
+    unbatched on XLA's CPU backend the transposed form took 2.8 ms a 1024-column
+    product against 0.19 ms, and a 1024 x 1024 kernel 9.4 s against 0.4 s."""
     n = a.shape[-1]
 
     def column(j, q):
         done = q * (jnp.arange(n) < j)  # the finished columns; the rest masked out
         v = q[:, j]
         for _ in range(2):  # "twice is enough" (Giraud et al. 2005)
-            v = v - done @ (done.T @ v)
+            v = v - done @ (v @ done)
         return q.at[:, j].set(v / jnp.linalg.norm(v))
 
     return jax.lax.fori_loop(0, n, column, a)
