@@ -143,6 +143,10 @@ def test_run_dir_layout(uninterrupted):
     summary = json.loads((d / "summary.json").read_text())
     assert summary["env_steps"] == 160
     assert set(summary["eval/success_rate"]) == {"mean", "stderr", "per_seed"}
+    # the wall's parts: start-up (set-up, initial state) and the chunk's compile
+    assert 0 < summary["startup_s"] and 0 < summary["compile_s"]
+    assert summary["startup_s"] + summary["compile_s"] < summary["wall_s"]
+    assert summary["startup_s"] == pytest.approx(uninterrupted.startup_s)
     last = _train_records(d)[-1]
     assert last["step"] == 160 and len(last["critic/loss/per_seed"]) == 2
 
