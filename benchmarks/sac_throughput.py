@@ -130,9 +130,7 @@ def run_e2e(args, base: cfg.RunConfig) -> list[dict]:
             result = loop.train(config, Path(tmp) / "run")
             wall = time.perf_counter() - t0
             records = read(Path(tmp) / "run" / "metrics.jsonl")
-        # Where the wall went: start-up (set-up and the initial state, its compile
-        # included), the chunk's compile, the chunks alone, the evaluations (their first
-        # compile included), and the rest (the final checkpoint, the host loop's ends).
+        # where the wall went: see the module doc (startup_s ... other_s)
         chunks = sum(r.get("time/chunk_s") or 0.0 for r in records)
         evals = sum(r.get("time/eval_s") or 0.0 for r in records)
         row = {"seeds": s, "steps_per_seed": config.steps, "num_envs": config.train.num_envs,

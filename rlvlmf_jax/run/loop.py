@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -49,7 +50,9 @@ class RunResult:
     wall_s: float  # this call, compile included
     compile_s: float  # the training chunk's
     env_steps: int
-    startup_s: float = 0.0  # from the call to the chunk's compile: set-up, restore, init
+    # from the call to the chunk's compile: set-up, restore, init; nan where not measured
+    # (the learned loop, whose compile_s is its first chunk, compile and run together)
+    startup_s: float = math.nan
 
 
 def make_trainer(config: cfg.RunConfig, task: Any | None = None) -> Trainer:
